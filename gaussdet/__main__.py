@@ -1,0 +1,5 @@
+import sys
+
+from gaussdet.cli import main
+
+sys.exit(main())

@@ -1,0 +1,20 @@
+"""User-facing errors.
+
+Every problem caused by the user's input (a bad file, a wrong option) is raised as
+:class:`GaussDetError` with a one-line message that names the file and the problem.
+The command line prints that line and exits with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+class GaussDetError(Exception):
+    """An error caused by input, reported to the user in one line."""
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        self.path = None if path is None else os.fspath(path)
+        full = f"{self.path}: {message}" if self.path is not None else message
+        # One line, whatever the underlying library said.
+        super().__init__(" ".join(str(full).split()))

@@ -1,0 +1,147 @@
+"""A scene folder as trainers write it: Gaussians + cameras + images.
+
+Layouts understood:
+
+* INRIA / LaGa / OpenGaussian output: ``cameras.json`` and
+  ``point_cloud/iteration_*/point_cloud.ply`` (highest iteration unless ``iteration``),
+  images in ``SCENE/images`` or ``images=``.
+* A COLMAP dataset folder (``sparse/0``) or a ``transforms.json`` plus ``ply=``.
+* A bare ``.ply`` file (Gaussians only, no cameras).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+from gaussdet.io.cameras import Camera, load_cameras
+from gaussdet.io.gaussians import GaussianModel, read_ply
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
+PLY_NAMES = ("point_cloud.ply", "scene_point_cloud.ply")
+
+
+@dataclass
+class Scene:
+    """Gaussians, cameras (sorted by name) and where the images are."""
+
+    gaussians: GaussianModel
+    cameras: list[Camera]
+    root: Path | None = None
+    ply_path: Path | None = None
+    images_dir: Path | None = None
+    meta: dict = field(default_factory=dict)
+
+    def camera(self, name: str) -> Camera:
+        for c in self.cameras:
+            if c.name == name or c.image_name == name:
+                return c
+        known = ", ".join(c.name for c in self.cameras[:5])
+        raise GaussDetError(f"no camera named '{name}' (cameras: {known}{', ...' if len(self.cameras) > 5 else ''})")
+
+    def image_path(self, cam: Camera) -> Path:
+        """The image file of ``cam``; a one-line error if there is none."""
+        if self.images_dir is None:
+            raise GaussDetError(f"no image folder for camera '{cam.name}' (give --images)")
+        cands = [self.images_dir / cam.image_name] if cam.image_name else []
+        cands += [self.images_dir / Path(cam.image_name).name] if cam.image_name else []
+        cands += [self.images_dir / f"{cam.name}{ext}" for ext in IMAGE_EXTS]
+        for p in cands:
+            if p.is_file():
+                return p
+        raise GaussDetError(f"camera '{cam.name}' has no image", self.images_dir)
+
+    def load_image(self, cam: Camera) -> np.ndarray:
+        """[H, W, 3] uint8 RGB image of ``cam``, resized to the camera size if needed."""
+        return read_image(self.image_path(cam), (cam.width, cam.height))
+
+    def check_images(self) -> None:
+        for c in self.cameras:
+            self.image_path(c)
+
+
+def read_image(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            if size is not None and im.size != tuple(size):
+                im = im.resize(tuple(size), Image.BILINEAR)
+            return np.asarray(im, np.uint8).copy()
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise GaussDetError(f"unreadable image ({type(e).__name__}: {e})", path) from None
+
+
+def find_ply(root: Path, iteration: int | None = None) -> Path:
+    pc = root / "point_cloud"
+    if not pc.is_dir():
+        raise GaussDetError("no point_cloud/ folder (expected point_cloud/iteration_*/point_cloud.ply)", root)
+    its = []
+    for d in pc.iterdir():
+        m = re.fullmatch(r"iteration_(\d+)", d.name)
+        if m and d.is_dir() and any((d / n).is_file() for n in PLY_NAMES):
+            its.append((int(m.group(1)), d))
+    if not its:
+        raise GaussDetError("no point_cloud/iteration_*/point_cloud.ply found", root)
+    if iteration is not None:
+        match = [d for it, d in its if it == iteration]
+        if not match:
+            raise GaussDetError(f"no iteration_{iteration} (have {sorted(i for i, _ in its)})", pc)
+        d = match[0]
+    else:
+        d = max(its)[1]
+    return next(d / n for n in PLY_NAMES if (d / n).is_file())
+
+
+def load_scene(
+    path: str | os.PathLike,
+    *,
+    iteration: int | None = None,
+    images: str | os.PathLike | None = None,
+    ply: str | os.PathLike | None = None,
+    drop_invalid: bool = False,
+) -> Scene:
+    """Open a scene folder (or a bare PLY). See the module docstring for layouts."""
+    path = Path(path)
+    if not path.exists():
+        raise GaussDetError("no such file or folder", path)
+    if path.is_file() and path.suffix.lower() == ".ply":
+        g = read_ply(path, drop_invalid=drop_invalid)
+        return Scene(g, [], root=path.parent, ply_path=path)
+    if path.is_file():
+        raise GaussDetError("expected a scene folder or a .ply file", path)
+
+    if ply is not None:
+        ply_path = Path(ply)
+    elif (path / "point_cloud").is_dir():
+        ply_path = find_ply(path, iteration)
+    else:
+        raise GaussDetError("no Gaussians: no point_cloud/iteration_*/point_cloud.ply here (give --ply)", path)
+    gaussians = read_ply(ply_path, drop_invalid=drop_invalid)
+
+    cam_src = None
+    for cand in ("cameras.json", "transforms.json", "transforms_train.json"):
+        if (path / cand).is_file():
+            cam_src = path / cand
+            break
+    if cam_src is None:
+        for sub in (path / "sparse" / "0", path / "sparse", path):
+            if (sub / "cameras.bin").is_file() or (sub / "cameras.txt").is_file():
+                cam_src = sub
+                break
+    cameras = sorted(load_cameras(cam_src), key=lambda c: c.name) if cam_src is not None else []
+
+    if images is not None:
+        images_dir = Path(images)
+        if not images_dir.is_dir():
+            raise GaussDetError("image folder not found", images_dir)
+    else:
+        images_dir = path / "images" if (path / "images").is_dir() else None
+    return Scene(gaussians, cameras, root=path, ply_path=ply_path, images_dir=images_dir,
+                 meta={"camera_source": str(cam_src) if cam_src else None})

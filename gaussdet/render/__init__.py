@@ -1,0 +1,22 @@
+"""Rendering: an exact CPU/torch rasterizer with per-Gaussian contributions.
+
+``rasterize`` (RGB / features / alpha / depth + per-Gaussian max and accumulated
+weight), ``isolated_group_weights`` (the same weights with each instance group rendered
+alone, all groups in one pass), ``pixel_weights`` (the sparse pixel-by-Gaussian weight
+matrix for feature training) and ``render_view`` (a :class:`GaussianModel` and a
+:class:`Camera` in, an image out).
+"""
+
+from gaussdet.render.rasterize import (
+    GroupWeights,
+    RenderOutput,
+    isolated_group_weights,
+    pixel_weights,
+    rasterize,
+)
+from gaussdet.render.view import SceneTensors, render_view, scene_tensors
+
+__all__ = [
+    "GroupWeights", "RenderOutput", "SceneTensors", "isolated_group_weights", "pixel_weights",
+    "rasterize", "render_view", "scene_tensors",
+]
