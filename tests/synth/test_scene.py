@@ -1,0 +1,53 @@
+import json
+
+import numpy as np
+import pytest
+
+from gaussdet.io.scene import load_scene
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.vocab import CATEGORIES
+from gaussdet.synth.write import write_scene
+
+
+def test_vocabulary_and_determinism():
+    assert len(CATEGORIES) >= 15
+    a, b = make_scene("tiny", seed=3), make_scene("tiny", seed=3)
+    np.testing.assert_array_equal(a.gaussians.means, b.gaussians.means)
+    assert [o.category for o in a.objects] == [o.category for o in b.objects]
+    c = make_scene("tiny", seed=4)
+    assert len(c.gaussians) != len(a.gaussians) or not np.array_equal(c.gaussians.means, a.gaussians.means)
+
+
+def test_presets_have_duplicates_stacks_and_views():
+    s = make_scene("cluttered", seed=0)
+    cats = [o.category for o in s.objects]
+    assert len(s.objects) >= 40 and len(s.cameras) >= 100
+    assert len(set(cats)) < len(cats)  # repeated categories
+    assert any(o.support is not None for o in s.objects)  # stacked objects
+    assert (s.instance_ids >= 0).sum() > 0.3 * len(s.instance_ids)
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    write_scene(make_scene("tiny", seed=1), out, progress=False)
+    return out
+
+
+def test_written_like_a_trained_scene(tiny_scene):
+    s = load_scene(tiny_scene)
+    assert len(s.cameras) == 12 and s.gaussians.sh_degree == 0
+    s.check_images()
+    meta = json.loads((tiny_scene / "gt" / "scene.json").read_text())
+    assert meta["synthetic"] and meta["eval_frames"]
+    gt = np.load(tiny_scene / "gt" / "gaussians.npz")
+    assert len(gt["instance_ids"]) == len(s.gaussians)
+    lab = json.loads((tiny_scene / "gt" / "lerf_ovs" / f"{meta['eval_frames'][0]}.json").read_text())
+    assert lab["info"]["width"] == 128 and lab["objects"]
+    assert all(len(o["segmentation"]) >= 3 for o in lab["objects"])
+    refs = list((tiny_scene / "gt" / "ref_lerf" / "json").glob("*.json"))
+    assert refs
+    ann = json.loads(refs[0].read_text())
+    for o in ann["object"]:
+        assert "_" not in o["category"] and o["segmentation"].startswith(o["category"] + "_")
+        assert (tiny_scene / "gt" / "ref_lerf" / "gt_mask" / o["segmentation"]).is_file() and o["sentence"]
