@@ -81,6 +81,38 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from gaussdet import eval as ev
+
+    if args.benchmark == "lerf-ovs":
+        res = ev.evaluate_lerf_ovs(args.pred, args.labels, args.scores)
+        rows = [(it.get("scene", ""), it["frame"], it["query"], it["iou"]) for it in res["items"]]
+        head = ("scene", "frame", "query", "IoU")
+        summary = f"mIoU {res['miou']:.4f}  Acc@0.25 {res['acc@0.25']:.4f}  Acc@0.5 {res['acc@0.5']:.4f}"
+        if "localization_accuracy" in res:
+            summary += f"  localization {res['localization_accuracy']:.4f}"
+    elif args.benchmark == "ref-lerf":
+        frames = args.frames.split(",") if args.frames else None
+        res = ev.evaluate_ref_lerf(args.pred, args.annotations, frames)
+        rows = [(it.get("scene", ""), it["frame"], it["sentence"], it["iou"]) for it in res["items"]]
+        head = ("scene", "frame", "sentence", "IoU")
+        summary = f"mIoU {res['miou']:.4f}  (ReferSplat-compatible, last sentence per object: {res['miou_refersplat']:.4f})"
+    else:
+        res = ev.evaluate_scannet(args.pred, args.gt, args.classes, args.opacity_from)
+        rows = [("", k, v["points"], v["iou"], v["acc"]) for k, v in res["items"].items()]
+        head = ("", "class", "points", "IoU", "Acc")
+        summary = f"mIoU {res['miou']:.4f}  mAcc {res['macc']:.4f}"
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    for r in rows:
+        print("  ".join(f"{x:.4f}" if isinstance(x, float) else str(x) for x in r if x != ""))
+    for prob in res.get("problems", [])[:20]:
+        print(f"warning: {prob}", file=sys.stderr)
+    print(summary)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from gaussdet.demo import run_demo
 
@@ -114,6 +146,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="small", help="tiny | small (default) | medium | cluttered")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("eval", help="score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol")
+    esub = p.add_subparsers(dest="benchmark", required=True)
+    e = esub.add_parser("lerf-ovs", help="binary masks PRED/<frame>/<query>.png vs LeRF-OVS label files")
+    e.add_argument("--pred", required=True)
+    e.add_argument("--labels", required=True, help="folder of frame_*.json (or of scene folders)")
+    e.add_argument("--scores", help="score maps SCORES/<frame>/<query>.npy for localization accuracy")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_eval)
+    e = esub.add_parser("ref-lerf", help="binary masks PRED/<frame>/<sentence>.png vs Ref-LeRF annotations")
+    e.add_argument("--pred", required=True)
+    e.add_argument("--annotations", required=True, help="scene folder with json/ and gt_mask/")
+    e.add_argument("--frames", help="comma-separated frames to score (default: all annotated)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_eval)
+    e = esub.add_parser("scannet", help="per-point class predictions vs a ScanNet labels PLY")
+    e.add_argument("--pred", required=True, help=".npy int array, classes 1..C in list order, 0 = none")
+    e.add_argument("--gt", required=True, help="SCENE_vh_clean_2.labels.ply")
+    e.add_argument("--classes", default="19", help="19, 15, 10 or a class-list file")
+    e.add_argument("--opacity-from", help="Gaussian PLY: points with opacity < 0.1 are ignored")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic scene, with a report")
     p.add_argument("--out", default="gaussdet-demo", help="output folder (default: ./gaussdet-demo)")

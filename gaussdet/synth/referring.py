@@ -48,12 +48,25 @@ def referring_expressions(scene, masks: dict[str, np.ndarray], frames: list[str]
                 xs = {p.instance: _project_x(cam, p.position) for p in vis_same}
                 order = sorted(xs, key=xs.get)
                 if order[0] == o.instance:
-                    sents.append(("viewpoint", f"the leftmost {o.category}"))
+                    sents.append(("viewpoint-left", f"the leftmost {o.category}"))
                 elif order[-1] == o.instance:
-                    sents.append(("viewpoint", f"the rightmost {o.category}"))
+                    sents.append(("viewpoint-right", f"the rightmost {o.category}"))
             for kind, s in sents:
-                out.append({"frame": f, "instance": o.instance, "sentence": s, "kind": kind})
+                out.append({"frame": f, "instance": o.instance, "category": o.category, "sentence": s, "kind": kind})
     return out
+
+
+def referent(entry: dict, scene_objects: list[dict], visible: dict[int, int], cam) -> int | None:
+    """The instance a sentence names in a given view: fixed for most kinds; for
+    viewpoint sentences, the leftmost/rightmost visible object of the category there."""
+    kind = entry["kind"]
+    if not kind.startswith("viewpoint"):
+        return entry["instance"]
+    cands = [o for o in scene_objects if o["category"] == entry["category"] and visible.get(o["instance"], 0) >= 40]
+    if not cands:
+        return None
+    xs = sorted(cands, key=lambda o: _project_x(cam, np.asarray(o["position"])))
+    return (xs[0] if kind.endswith("left") else xs[-1])["instance"]
 
 
 def _project_x(cam, p) -> float:

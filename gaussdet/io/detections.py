@@ -1,0 +1,142 @@
+"""2D detections and their exchange format, COCO-style detection JSON.
+
+``images [{id, file_name, width, height}]``, ``categories [{id, name}]`` whose names are
+the prompts (class labels or referring sentences), ``annotations [{id, image_id,
+category_id, bbox [x, y, w, h] in original pixels, score}]``. ``info`` says which
+detector made the file (and ``simulated: true`` for the synthetic benchmark's).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+
+
+@dataclass
+class ImageDetections:
+    """Detections of one image. boxes [K, 4] xyxy pixels; labels [K] prompt index;
+    scores [K] (NaN where the detector gives none, e.g. Qwen2.5-VL)."""
+
+    boxes: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    width: int
+    height: int
+
+    @classmethod
+    def empty(cls, width: int, height: int) -> "ImageDetections":
+        return cls(np.zeros((0, 4), np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32), width, height)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+@dataclass
+class Detections:
+    """Detections for a set of images with one prompt list."""
+
+    prompts: list[str]
+    images: dict[str, ImageDetections] = field(default_factory=dict)  # image stem -> detections
+    info: dict = field(default_factory=dict)
+
+    def prompt_index(self, prompt: str) -> int:
+        try:
+            return self.prompts.index(prompt)
+        except ValueError:
+            raise GaussDetError(f"prompt '{prompt}' is not in the detections (have: {', '.join(self.prompts[:8])})") from None
+
+    def subset(self, prompts: list[str]) -> "Detections":
+        """Only the given prompts, re-indexed in that order."""
+        idx = {self.prompt_index(p): i for i, p in enumerate(prompts)}
+        out = Detections(list(prompts), {}, dict(self.info))
+        for k, d in self.images.items():
+            keep = np.array([int(l) in idx for l in d.labels], bool)
+            out.images[k] = ImageDetections(d.boxes[keep], np.array([idx[int(l)] for l in d.labels[keep]], np.int64),
+                                            d.scores[keep], d.width, d.height)
+        return out
+
+    def merge(self, other: "Detections") -> "Detections":
+        """Union of two sets over the union of prompts (other's prompts appended)."""
+        prompts = list(self.prompts) + [p for p in other.prompts if p not in self.prompts]
+        out = Detections(prompts, {}, dict(self.info))
+        for src in (self, other):
+            remap = np.array([prompts.index(p) for p in src.prompts], np.int64)
+            for k, d in src.images.items():
+                cur = out.images.get(k, ImageDetections.empty(d.width, d.height))
+                out.images[k] = ImageDetections(np.concatenate([cur.boxes, d.boxes]),
+                                                np.concatenate([cur.labels, remap[d.labels] if len(d) else d.labels]),
+                                                np.concatenate([cur.scores, d.scores]), d.width, d.height)
+        return out
+
+
+def to_coco(det: Detections) -> dict:
+    images, anns = [], []
+    for i, (name, d) in enumerate(sorted(det.images.items())):
+        images.append({"id": i + 1, "file_name": name, "width": int(d.width), "height": int(d.height)})
+        for b, l, s in zip(d.boxes, d.labels, d.scores):
+            x1, y1, x2, y2 = (float(v) for v in b)
+            a = {"id": len(anns) + 1, "image_id": i + 1, "category_id": int(l) + 1,
+                 "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
+                 "area": round((x2 - x1) * (y2 - y1), 3), "iscrowd": 0}
+            if np.isfinite(s):
+                a["score"] = round(float(s), 5)
+            anns.append(a)
+    return {"info": det.info, "images": images,
+            "categories": [{"id": i + 1, "name": p} for i, p in enumerate(det.prompts)], "annotations": anns}
+
+
+def write_coco(path: str | os.PathLike, det: Detections) -> None:
+    from gaussdet.utils.atomic import write_json
+
+    write_json(path, to_coco(det), indent=None)
+
+
+def read_coco(path: str | os.PathLike) -> Detections:
+    """Read COCO-style detections. Boxes that are not finite or have no area are dropped
+    (counted in ``info['dropped_boxes']``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GaussDetError("detection file not found", path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8-sig"))
+        cats = sorted(d["categories"], key=lambda c: c["id"])
+        images = d["images"]
+        anns = d.get("annotations", [])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise GaussDetError(f"not a COCO-style detection file ({type(e).__name__}: {e})", path) from None
+    prompts = [str(c["name"]) for c in cats]
+    cat_index = {c["id"]: i for i, c in enumerate(cats)}
+    by_id = {}
+    det = Detections(prompts, {}, dict(d.get("info", {})))
+    for im in images:
+        stem = Path(str(im["file_name"])).stem
+        by_id[im["id"]] = stem
+        det.images[stem] = ImageDetections.empty(int(im.get("width", 0)), int(im.get("height", 0)))
+    rows: dict[str, list] = {k: [] for k in det.images}
+    dropped = 0
+    for a in anns:
+        try:
+            x, y, w, h = (float(v) for v in a["bbox"])
+            stem = by_id[a["image_id"]]
+            lab = cat_index[a["category_id"]]
+        except (KeyError, TypeError, ValueError):
+            dropped += 1
+            continue
+        if not all(np.isfinite([x, y, w, h])) or w <= 0 or h <= 0:
+            dropped += 1
+            continue
+        rows[stem].append((x, y, x + w, y + h, lab, float(a.get("score", np.nan))))
+    for stem, r in rows.items():
+        if r:
+            arr = np.asarray(r, np.float64)
+            im = det.images[stem]
+            det.images[stem] = ImageDetections(arr[:, :4].astype(np.float32), arr[:, 4].astype(np.int64),
+                                               arr[:, 5].astype(np.float32), im.width, im.height)
+    det.info["dropped_boxes"] = dropped
+    return det

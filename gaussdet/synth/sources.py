@@ -1,0 +1,280 @@
+"""Simulated 2D sources for the synthetic benchmark: measuring instruments, not models.
+
+* :func:`simulated_detections`: an open-vocabulary detector made from the visible
+  ground-truth masks, with box jitter, misses, false positives, class confusion,
+  duplicates and scores.
+* :func:`simulated_referring`: a referring detector that boxes the right instance with
+  probability ``p_correct``, else a same-category distractor, else nothing.
+* :func:`simulated_masks`: SAM-like masks in the LangSplat ``_s.npy`` layout (levels
+  default/s/m/l, global ids, -1 = none) with over- and under-segmentation.
+
+They need a scene written by ``gaussdet synth`` (its ``gt/`` folder) and say so
+otherwise. Every file they write is marked ``simulated``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+from gaussdet.io.detections import Detections, ImageDetections
+
+
+@dataclass(frozen=True)
+class DetectorNoise:
+    jitter: float = 0.06  # std of each box edge, as a fraction of the box size
+    miss_rate: float = 0.12
+    false_positives: float = 0.4  # expected wrong boxes per image
+    confusion: float = 0.06  # probability a true box gets another prompt
+    duplicates: float = 0.05
+    min_pixels: int = 40  # objects with fewer visible pixels are not detected
+
+
+@dataclass(frozen=True)
+class MaskNoise:
+    over_segment: float = 0.1  # an object's m-level mask split in two
+    under_segment: float = 0.1  # two neighbouring objects merged at the m level
+    drop: float = 0.05  # a mask missing
+    boundary: int = 1  # pixels of random erosion / dilation
+    min_pixels: int = 30
+
+
+def load_gt(scene_dir: str | os.PathLike) -> dict:
+    scene_dir = Path(scene_dir)
+    p = scene_dir / "gt" / "scene.json"
+    if not p.is_file():
+        raise GaussDetError("the simulated sources need a synthetic scene made by 'gaussdet synth' (no gt/scene.json)",
+                            scene_dir)
+    return json.loads(p.read_text())
+
+
+def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(scene_dir / "gt" / "instance_masks" / f"{frame}.png")).astype(np.int64) - 1
+
+
+def _bbox(mask: np.ndarray) -> np.ndarray | None:
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+
+
+def _jitter(rng, box, s, w, h):
+    bw, bh = box[2] - box[0], box[3] - box[1]
+    j = rng.normal(0, s, 4) * [bw, bh, bw, bh]
+    b = box + j
+    b[[0, 2]] = np.clip(np.sort(b[[0, 2]]), 0, w)
+    b[[1, 3]] = np.clip(np.sort(b[[1, 3]]), 0, h)
+    return b
+
+
+def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise: DetectorNoise = DetectorNoise(),
+                         seed: int = 0, frames: list[str] | None = None) -> Detections:
+    """Boxes for ``prompts`` (object categories) in every view, from the ground truth."""
+    scene_dir = Path(scene_dir)
+    gt = load_gt(scene_dir)
+    objs = gt["objects"]
+    cams = json.loads((scene_dir / "cameras.json").read_text())
+    rng = np.random.default_rng(seed)
+    det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
+    pidx = {p: i for i, p in enumerate(prompts)}
+    for c in cams:
+        name = c["img_name"]
+        if frames is not None and name not in frames:
+            continue
+        w, h = c["width"], c["height"]
+        m = instance_mask(scene_dir, name)
+        rows = []
+        boxes_here = []
+        for o in objs:
+            vis = m == o["instance"]
+            if vis.sum() < noise.min_pixels:
+                continue
+            box = _bbox(vis)
+            boxes_here.append(box)
+            if o["category"] not in pidx or rng.random() < noise.miss_rate:
+                continue
+            lab = pidx[o["category"]]
+            if len(prompts) > 1 and rng.random() < noise.confusion:
+                lab = int(rng.choice([i for i in range(len(prompts)) if i != lab]))
+            rows.append((_jitter(rng, box, noise.jitter, w, h), lab, rng.uniform(0.45, 0.98)))
+            if rng.random() < noise.duplicates:
+                rows.append((_jitter(rng, box, noise.jitter * 2.5, w, h), lab, rng.uniform(0.2, 0.6)))
+        for _ in range(rng.poisson(noise.false_positives)):
+            if boxes_here and rng.random() < 0.6:  # a wrong label on some real thing
+                box = _jitter(rng, boxes_here[int(rng.integers(len(boxes_here)))], noise.jitter * 2, w, h)
+            else:  # a box on the background
+                bw, bh = rng.uniform(0.05, 0.3) * w, rng.uniform(0.05, 0.3) * h
+                x, y = rng.uniform(0, w - bw), rng.uniform(0, h - bh)
+                box = np.array([x, y, x + bw, y + bh])
+            rows.append((box, int(rng.integers(len(prompts))), rng.uniform(0.1, 0.5)))
+        rows = [r for r in rows if r[0][2] - r[0][0] >= 1 and r[0][3] - r[0][1] >= 1]
+        det.images[name] = ImageDetections(
+            np.array([r[0] for r in rows], np.float32).reshape(-1, 4), np.array([r[1] for r in rows], np.int64),
+            np.array([r[2] for r in rows], np.float32), w, h)
+    return det
+
+
+def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_correct: float = 0.8,
+                        p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0) -> Detections:
+    """A referring detector: each sentence is a prompt; one box (or none) per view."""
+    from gaussdet.io.cameras import read_inria_cameras
+    from gaussdet.synth.referring import referent
+
+    scene_dir = Path(scene_dir)
+    gt = load_gt(scene_dir)
+    known = {}
+    for e in gt["referring"]:
+        known.setdefault(e["sentence"], e)
+    unknown = [s for s in sentences if s not in known]
+    if unknown:
+        raise GaussDetError(f"the simulated referring detector only knows this scene's generated expressions; "
+                            f"unknown: '{unknown[0]}'", scene_dir / "gt" / "scene.json")
+    objs = gt["objects"]
+    cams = read_inria_cameras(scene_dir / "cameras.json")
+    rng = np.random.default_rng(seed)
+    det = Detections(list(sentences), {}, {"detector": "simulated-referring", "simulated": True,
+                                           "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed})
+    for cam in cams:
+        m = instance_mask(scene_dir, cam.name)
+        ids, counts = np.unique(m[m >= 0], return_counts=True)
+        visible = dict(zip(ids.tolist(), counts.tolist()))
+        rows = []
+        for si, s in enumerate(sentences):
+            e = known[s]
+            target = referent(e, objs, visible, cam)
+            r = rng.random()
+            pick = None
+            if target is not None and visible.get(target, 0) >= 40 and r < p_correct:
+                pick = target
+            elif rng.random() < p_distractor:
+                same = [o["instance"] for o in objs if o["category"] == e["category"] and o["instance"] != target
+                        and visible.get(o["instance"], 0) >= 40]
+                others = [i for i in visible if visible[i] >= 40 and i != target]
+                pool = same or others
+                pick = int(rng.choice(pool)) if pool else None
+            if pick is None:
+                continue
+            box = _jitter(rng, _bbox(m == pick), jitter, cam.width, cam.height)
+            if box[2] - box[0] >= 1 and box[3] - box[1] >= 1:
+                rows.append((box, si, rng.uniform(0.5, 0.95)))
+        det.images[cam.name] = ImageDetections(
+            np.array([r[0] for r in rows], np.float32).reshape(-1, 4), np.array([r[1] for r in rows], np.int64),
+            np.array([r[2] for r in rows], np.float32), cam.width, cam.height)
+    return det
+
+
+def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise = MaskNoise(),
+                    seed: int = 0, progress: bool = True) -> Path:
+    """Write ``<frame>_s.npy`` SAM-like masks for every view (see module docstring).
+
+    Levels: s = object parts (each object split in two across its centroid) and
+    structure pieces; m = objects and structures; l = stacks merged (an apple with its
+    book) and structures; default = m. Resumable: existing files are kept.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from gaussdet.io.cameras import read_inria_cameras
+    from gaussdet.io.gaussians import read_ply
+    from gaussdet.io.scene import find_ply
+    from gaussdet.render.view import render_label_map, scene_tensors
+    from gaussdet.utils.atomic import save_npy, write_json
+
+    scene_dir, out_dir = Path(scene_dir), Path(out_dir)
+    gt = load_gt(scene_dir)
+    objs = gt["objects"]
+    n_obj = len(objs)
+    g = np.load(scene_dir / "gt" / "gaussians.npz")
+    # One label per object and per structure piece (table, floor, each of 4 walls).
+    g_model = read_ply(find_ply(scene_dir))
+    struct = g["structure_ids"]
+    wall_piece = np.where(struct == 2, _wall_index(g_model.means), 0)
+    piece = np.where(g["instance_ids"] >= 0, g["instance_ids"],
+                     np.where(struct == 0, n_obj, np.where(struct == 1, n_obj + 1, n_obj + 2 + wall_piece)))
+    st = scene_tensors(g_model)
+    labels_t = torch.as_tensor(piece)
+    stack_of = {o["instance"]: (o["support"] if o["support"] is not None else o["instance"]) for o in objs}
+    cams = read_inria_cameras(scene_dir / "cameras.json")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "simulated.json", {"source": "simulated SAM-like masks (gaussdet)", "simulated": True,
+                                            "noise": asdict(noise), "seed": seed})
+    for ci, cam in enumerate(tqdm(cams, desc="simulated masks", unit="view", disable=not progress)):
+        path = out_dir / f"{cam.name}_s.npy"
+        if path.is_file():
+            continue
+        rng = np.random.default_rng([seed, ci])
+        lab, _ = render_label_map(st, cam, labels_t, n_obj + 6)
+        lab = lab.numpy()
+        m_masks, s_masks, l_masks = [], [], []
+        for k in np.unique(lab[lab >= 0]):
+            mk = lab == k
+            if mk.sum() < noise.min_pixels:
+                continue
+            if k < n_obj:
+                if rng.random() < noise.drop:
+                    continue
+                mk = _boundary_noise(rng, mk, noise.boundary)
+                parts = _split(mk, rng)
+                s_masks += parts
+                m_masks += parts if rng.random() < noise.over_segment else [mk]
+            else:
+                m_masks.append(mk)
+                s_masks += _split(mk, rng) if k == n_obj + 1 else [mk]  # floor pieces at s
+        # l level: stacks merged
+        for root in sorted(set(stack_of.values())):
+            mk = np.isin(lab, [i for i, r in stack_of.items() if r == root])
+            if mk.sum() >= noise.min_pixels:
+                l_masks.append(mk)
+        l_masks += [lab == k for k in range(n_obj, n_obj + 6) if (lab == k).sum() >= noise.min_pixels]
+        # under-segmentation: merge a random object mask with its nearest neighbour at m
+        if rng.random() < noise.under_segment and len(m_masks) > 2:
+            i = int(rng.integers(len(m_masks)))
+            ci_ = np.argwhere(m_masks[i]).mean(0)
+            dist = [np.inf if j == i else np.linalg.norm(np.argwhere(mm).mean(0) - ci_) for j, mm in enumerate(m_masks)]
+            j = int(np.argmin(dist))
+            m_masks[i] = m_masks[i] | m_masks[j]
+            m_masks.pop(j)
+        layers = [m_masks, s_masks, m_masks, l_masks]  # default, s, m, l
+        seg = np.full((4, cam.height, cam.width), -1.0, np.float32)
+        offset = 0
+        for li, masks in enumerate(layers):
+            for i, mk in enumerate(sorted(masks, key=lambda a: -a.sum())):  # larger first, smaller on top
+                seg[li][mk] = offset + i
+            offset += len(masks)
+        save_npy(path, seg)
+    return out_dir
+
+
+def _wall_index(means: np.ndarray) -> np.ndarray:
+    ax = np.abs(means[:, 0]) > np.abs(means[:, 1])
+    return np.where(ax, np.where(means[:, 0] > 0, 0, 1), np.where(means[:, 1] > 0, 2, 3))
+
+
+def _boundary_noise(rng, mask, px):
+    import cv2
+
+    if px <= 0:
+        return mask
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    op = cv2.dilate if rng.random() < 0.5 else cv2.erode
+    out = op(mask.astype(np.uint8), k).astype(bool)
+    return out if out.sum() > 10 else mask
+
+
+def _split(mask, rng) -> list[np.ndarray]:
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 80:
+        return [mask]
+    a = rng.uniform(0, np.pi)
+    d = (xs - xs.mean()) * np.cos(a) + (ys - ys.mean()) * np.sin(a)
+    p1 = np.zeros_like(mask)
+    p1[ys[d < 0], xs[d < 0]] = True
+    return [p1, mask & ~p1]

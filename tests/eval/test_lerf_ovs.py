@@ -1,0 +1,100 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from gaussdet.cli import main
+from gaussdet.eval import evaluate_lerf_ovs, load_lerf_labels, query_filename
+
+
+def test_real_label_files(fixtures):
+    gt = load_lerf_labels(fixtures / "lerf_ovs_labels" / "waldo_kitchen")
+    assert set(gt) == {"frame_00053", "frame_00066"}
+    f53 = gt["frame_00053"]
+    assert f53["shape"] == (725, 985)
+    assert f53["boxes"]["knife"].shape == (3, 4)  # three knives, one category
+    assert f53["masks"]["knife"].sum() == 9503  # their union (fillPoly after int32 truncation)
+    raw = json.loads((fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00066.json").read_bytes())
+    assert {type(o["iscrowd"]) for o in raw["objects"]} == {int, bool}  # mixed iscrowd parsed fine
+    assert b"\r\n" in (fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00053.json").read_bytes()
+
+
+def _save(path, mask):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray((mask * 255).astype(np.uint8)).save(path)
+
+
+def test_hand_checked_ious(tmp_path, fixtures):
+    labels = fixtures / "lerf_ovs_labels" / "waldo_kitchen"
+    gt = load_lerf_labels(labels)
+    pred = tmp_path / "pred"
+    cats53 = list(gt["frame_00053"]["masks"])
+    knife = gt["frame_00053"]["masks"]["knife"]
+    _save(pred / "frame_00053" / "knife.png", knife)  # perfect
+    other = cats53[1] if cats53[0] == "knife" else cats53[0]
+    _save(pred / "frame_00053" / f"{query_filename(other)}.png", np.zeros_like(knife))  # empty
+    # half overlap: keep the first half of the GT pixels (in raster order) of a third category
+    third = [c for c in cats53 if c not in ("knife", other)][0]
+    m = gt["frame_00053"]["masks"][third]
+    half = m.copy()
+    idx = np.flatnonzero(m)
+    half.flat[idx[len(idx) // 2:]] = False
+    _save(pred / "frame_00053" / f"{query_filename(third)}.png", half)
+    res = evaluate_lerf_ovs(pred, labels)
+    by = {(it["frame"], it["query"]): it["iou"] for it in res["items"]}
+    assert by[("frame_00053", "knife")] == 1.0
+    assert by[("frame_00053", other)] == 0.0
+    assert by[("frame_00053", third)] == pytest.approx(len(idx) // 2 / len(idx))
+    n = len(res["items"])
+    assert res["miou"] == pytest.approx(sum(by.values()) / n)  # every missing pair counts as 0
+    assert sum("missing" in p for p in res["problems"]) == n - 3
+
+
+def test_bad_prediction_files_count_as_documented(tmp_path, fixtures):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    shutil.copy(fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00053.json", labels)
+    gt = load_lerf_labels(labels)["frame_00053"]["masks"]
+    pred = tmp_path / "pred" / "frame_00053"
+    pred.mkdir(parents=True)
+    cats = list(gt)
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(pred / f"{query_filename(cats[0])}.png")  # wrong size
+    (pred / f"{query_filename(cats[1])}.png").write_bytes(b"garbage")  # unreadable
+    grey = (gt[cats[2]] * 200).astype(np.uint8)
+    grey[0, 0] = 17  # not binary: thresholded at 128
+    Image.fromarray(grey).save(pred / f"{query_filename(cats[2])}.png")
+    res = evaluate_lerf_ovs(tmp_path / "pred", labels)
+    by = {it["query"]: it["iou"] for it in res["items"]}
+    assert by[cats[0]] == 0.0 and by[cats[1]] == 0.0 and by[cats[2]] == 1.0
+    text = "\n".join(res["problems"])
+    assert "size 10x10" in text and "unreadable" in text and "not binary" in text
+
+
+def test_multi_scene_mean_of_means_and_localization(tmp_path, fixtures):
+    labels = tmp_path / "labels"
+    for s in ("a", "b"):
+        (labels / s).mkdir(parents=True)
+        shutil.copy(fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00066.json", labels / s)
+    gt = load_lerf_labels(labels / "a")["frame_00066"]
+    cat = list(gt["masks"])[0]
+    _save(tmp_path / "pred" / "a" / "frame_00066" / f"{query_filename(cat)}.png", gt["masks"][cat])
+    sc = np.zeros(gt["shape"], np.float32)
+    x1, y1, x2, y2 = gt["boxes"][cat][0]
+    sc[int((y1 + y2) / 2), int((x1 + x2) / 2)] = 1.0
+    (tmp_path / "scores" / "a" / "frame_00066").mkdir(parents=True)
+    np.save(tmp_path / "scores" / "a" / "frame_00066" / f"{query_filename(cat)}.npy", sc)
+    res = evaluate_lerf_ovs(tmp_path / "pred", labels, tmp_path / "scores")
+    na = res["scenes"]["a"]["num_pairs"]
+    assert res["scenes"]["a"]["miou"] == pytest.approx(1 / na) and res["scenes"]["b"]["miou"] == 0.0
+    assert res["miou"] == pytest.approx(0.5 / na)
+    assert res["scenes"]["a"]["localization_accuracy"] == pytest.approx(1 / na)
+
+
+def test_cli_json(tmp_path, fixtures, capsys):
+    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path), "--labels",
+                 str(fixtures / "lerf_ovs_labels" / "waldo_kitchen"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["miou"] == 0.0 and res["items"]
+    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path / "none"), "--labels", str(tmp_path)]) == 2
