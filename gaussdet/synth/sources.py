@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -82,13 +83,13 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
     gt = load_gt(scene_dir)
     objs = gt["objects"]
     cams = json.loads((scene_dir / "cameras.json").read_text())
-    rng = np.random.default_rng(seed)
     det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
     pidx = {p: i for i, p in enumerate(prompts)}
     for c in cams:
         name = c["img_name"]
         if frames is not None and name not in frames:
             continue
+        rng = np.random.default_rng([seed, zlib.crc32(name.encode()), zlib.crc32("\x1f".join(prompts).encode())])
         w, h = c["width"], c["height"]
         m = instance_mask(scene_dir, name)
         rows = []
@@ -123,7 +124,8 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
 
 
 def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_correct: float = 0.8,
-                        p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0) -> Detections:
+                        p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0,
+                        frames: list[str] | None = None) -> Detections:
     """A referring detector: each sentence is a prompt; one box (or none) per view."""
     from gaussdet.io.cameras import read_inria_cameras
     from gaussdet.synth.referring import referent
@@ -139,15 +141,17 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
                             f"unknown: '{unknown[0]}'", scene_dir / "gt" / "scene.json")
     objs = gt["objects"]
     cams = read_inria_cameras(scene_dir / "cameras.json")
-    rng = np.random.default_rng(seed)
     det = Detections(list(sentences), {}, {"detector": "simulated-referring", "simulated": True,
                                            "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed})
     for cam in cams:
+        if frames is not None and cam.name not in frames:
+            continue
         m = instance_mask(scene_dir, cam.name)
         ids, counts = np.unique(m[m >= 0], return_counts=True)
         visible = dict(zip(ids.tolist(), counts.tolist()))
         rows = []
         for si, s in enumerate(sentences):
+            rng = np.random.default_rng([seed, zlib.crc32(cam.name.encode()), zlib.crc32(s.encode())])
             e = known[s]
             target = referent(e, objs, visible, cam)
             r = rng.random()

@@ -1,0 +1,130 @@
+"""From instance features to instance groups.
+
+HDBSCAN (LaGa, paper supplementary A): per level, every mask of every training view gets
+a prototype (normalised mean of its pixels' normalised rendered features); prototypes
+are clustered with HDBSCAN (min_cluster_size 5, cluster_selection_epsilon 0.1/0.2/0.3
+for s/m/l, otherwise defaults: min_samples = min_cluster_size, 'eom'); a cluster centre
+is the normalised mean of its members; every Gaussian takes the centre of highest
+cosine (hard argmax).
+
+Which Gaussian feature meets the centres (``assignment``): ``"feature"`` is LaGa's, the
+Gaussian's own (segment-normalised prefix) feature. Training only constrains weighted
+*sums* of features, so a single Gaussian's feature can be far from what its pixels show;
+``"rendered"`` (our default) uses the Gaussian's back-projected feature, the
+blending-weighted mean over all views of the normalised rendered features of the pixels
+it contributes to. On the synthetic small scene (300 iterations) the object-level
+best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both). We use scikit-learn's HDBSCAN: same algorithm and parameters as
+the ``hdbscan`` package LaGa pins, no extra compiled dependency.
+
+k-means (OpenGaussian-style): k-means on [normalised level feature, w * normalised xyz].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gaussdet.errors import GaussDetError
+from gaussdet.grouping.features import LEVEL_PREFIX, level_feature, segment_normalize
+from gaussdet.grouping.groups import Groups
+
+EPSILON = {"s": 0.1, "m": 0.2, "l": 0.3, "default": 0.1}
+
+
+@dataclass(frozen=True)
+class GroupConfig:
+    min_cluster_size: int = 5
+    epsilon: tuple[tuple[str, float], ...] = tuple(EPSILON.items())
+    assignment: str = "rendered"  # or "feature" (LaGa)
+
+    def __post_init__(self):
+        if self.assignment not in ("rendered", "feature"):
+            raise ValueError("assignment must be 'rendered' or 'feature'")
+        if self.min_cluster_size < 2:
+            raise ValueError("min_cluster_size must be >= 2")
+
+
+def mask_prototypes(features: torch.Tensor, weights, targets, level: str, single_level: bool):
+    """Prototypes of all masks of a level over all views: ([M, d], [M, 2] (view, mask id))."""
+    d = 32 if single_level else LEVEL_PREFIX[level]
+    g = segment_normalize(features, single_level)
+    protos, index = [], []
+    for v, (W, t) in enumerate(zip(weights, targets)):  # W: ViewWeights
+        ids = torch.as_tensor(t[level])
+        valid = ids >= 0
+        if not bool(valid.any()):
+            continue
+        F = torch.nn.functional.normalize(W.render(g)[:, :d], dim=-1)
+        K = int(ids.max()) + 1
+        acc = torch.zeros(K, d).index_add_(0, ids[valid], F[valid])
+        present = torch.bincount(ids[valid], minlength=K) > 0
+        protos.append(torch.nn.functional.normalize(acc[present], dim=-1))
+        index.append(np.stack([np.full(int(present.sum()), v), np.nonzero(present.numpy())[0]], 1))
+    if not protos:
+        raise GaussDetError(f"no masks at level '{level}' to cluster")
+    return torch.cat(protos).numpy(), np.concatenate(index)
+
+
+def backprojected_feature(features: torch.Tensor, weights, level: str, single_level: bool) -> torch.Tensor:
+    """[N, d]: per Gaussian, the weighted mean over views of the normalised rendered
+    features of the pixels it blends into (a Gaussian seen nowhere keeps its own)."""
+    d = 32 if single_level else LEVEL_PREFIX[level]
+    g = segment_normalize(features, single_level)
+    acc = torch.zeros(features.shape[0], d)
+    for W in weights:
+        F = torch.nn.functional.normalize(W.render(g)[:, :d], dim=-1)
+        acc += torch.sparse.mm(W.Wt, F)
+    seen = acc.norm(dim=-1) > 1e-8
+    own = level_feature(features, level, single_level)
+    return torch.where(seen[:, None], torch.nn.functional.normalize(acc, dim=-1), own)
+
+
+def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str], single_level: bool,
+                    cfg: GroupConfig = GroupConfig(), progress: bool = True) -> Groups:
+    from sklearn.cluster import HDBSCAN
+
+    eps = dict(cfg.epsilon)
+    out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.assignment, "min_cluster_size": cfg.min_cluster_size,
+                           "epsilon": {lv: eps[lv] for lv in levels}, "single_level": single_level})
+    out.features = features.numpy().astype(np.float32)
+    for lv in tqdm(levels, desc="grouping: HDBSCAN", unit="level", disable=not progress):
+        protos, index = mask_prototypes(features, weights, targets, lv, single_level)
+        if len(protos) < cfg.min_cluster_size:
+            raise GaussDetError(f"level '{lv}': only {len(protos)} masks over all views; "
+                                f"HDBSCAN needs at least {cfg.min_cluster_size} (more views or masks needed)")
+        labels = HDBSCAN(min_cluster_size=cfg.min_cluster_size, cluster_selection_epsilon=eps[lv], copy=True).fit_predict(
+            protos.astype(np.float64))
+        k = int(labels.max()) + 1
+        if k == 0:
+            raise GaussDetError(f"level '{lv}': HDBSCAN found no clusters among {len(protos)} masks")
+        centers = np.stack([protos[labels == i].mean(0) for i in range(k)])
+        centers /= np.linalg.norm(centers, axis=1, keepdims=True).clip(1e-12)
+        if cfg.assignment == "rendered":
+            gf = backprojected_feature(features, weights, lv, single_level).numpy()
+        else:
+            gf = level_feature(features, lv, single_level).numpy()
+        name = "0" if single_level else lv
+        out.levels[name] = np.argmax(gf @ centers.T, axis=1).astype(np.int32)
+        out.centers[name] = centers.astype(np.float32)
+        out.mask_to_cluster[name] = np.concatenate([index, labels[:, None]], 1).astype(np.int32)
+    return out
+
+
+def kmeans_groups(features: np.ndarray, means: np.ndarray, k: int, pos_weight: float = 0.5, level: str = "m",
+                  single_level: bool = False, seed: int = 0) -> Groups:
+    """OpenGaussian-style grouping: k-means on [level feature, pos_weight * xyz / scene extent]."""
+    from sklearn.cluster import KMeans
+
+    if k < 1:
+        raise GaussDetError("k-means needs k >= 1")
+    f = level_feature(torch.as_tensor(features), level, single_level).numpy()
+    xyz = (means - means.mean(0)) / max(float(np.ptp(means, axis=0).max()), 1e-9)
+    X = np.concatenate([f, pos_weight * xyz], 1).astype(np.float64)
+    km = KMeans(n_clusters=min(k, len(X)), n_init=3, random_state=seed).fit(X)
+    name = "0" if single_level else level
+    return Groups({name: km.labels_.astype(np.int32)}, {name: km.cluster_centers_.astype(np.float32)},
+                  features.astype(np.float32), meta={"method": "kmeans", "k": k, "pos_weight": pos_weight,
+                                                     "level": level})

@@ -1,0 +1,64 @@
+"""Discrete semantic label maps from detections (paper, section 4.2).
+
+A view's map starts at -1 (background, kept for the SBR); boxes are sorted by the size
+weight w = box height + box width, descending (stable: equal weights keep detection
+order), and painted in that order, so smaller boxes end on top of larger ones (small
+objects usually stand in front). Boxes are scaled to the map resolution and cast to
+integer pixels by truncation with exclusive ends (``map[y1:y2, x1:x2] = label``), as
+Open-YOLO 3D's ``construct_label_maps``; boxes are clipped to the map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gaussdet.io.detections import ImageDetections
+
+
+def build_label_map(det: ImageDetections, width: int, height: int) -> np.ndarray:
+    """int32 [height, width] map of prompt indices, -1 = background.
+
+    Args:
+        det: boxes [K, 4] xyxy in the image's pixels (``det.width`` x ``det.height``).
+        width, height: resolution of the map (boxes are scaled from the image size).
+    """
+    lm = np.full((height, width), -1, np.int32)
+    if len(det) == 0:
+        return lm
+    sx = width / det.width if det.width else 1.0
+    sy = height / det.height if det.height else 1.0
+    b = det.boxes.astype(np.float64) * [sx, sy, sx, sy]
+    w = (b[:, 3] - b[:, 1]) + (b[:, 2] - b[:, 0])
+    order = np.argsort(-w, kind="stable")
+    x1 = np.clip(b[:, 0].astype(np.int64), 0, width)
+    y1 = np.clip(b[:, 1].astype(np.int64), 0, height)
+    x2 = np.clip(b[:, 2].astype(np.int64), 0, width)
+    y2 = np.clip(b[:, 3].astype(np.int64), 0, height)
+    for i in order:
+        lm[y1[i] : y2[i], x1[i] : x2[i]] = det.labels[i]
+    return lm
+
+
+def label_map_image(lm: np.ndarray, prompts: list[str], image: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:
+    """A coloured rendering of a label map (over the image if given), with a legend."""
+    from PIL import Image, ImageDraw
+
+    from gaussdet.grouping.pipeline import group_colors
+
+    h, w = lm.shape
+    pal = (group_colors(np.arange(max(len(prompts), 1)), seed=7) * 255).astype(np.uint8)
+    col = np.zeros((h, w, 3), np.uint8)
+    fg = lm >= 0
+    col[fg] = pal[lm[fg]]
+    if image is not None:
+        base = np.asarray(Image.fromarray(image).resize((w, h)), np.float32)
+        out = base.copy()
+        out[fg] = (1 - alpha) * base[fg] + alpha * col[fg]
+        col = out.astype(np.uint8)
+    im = Image.fromarray(col)
+    d = ImageDraw.Draw(im)
+    present = sorted(set(np.unique(lm[fg]).tolist()))
+    for j, k in enumerate(present[:12]):
+        d.rectangle([2, 2 + 12 * j, 10, 10 + 12 * j], fill=tuple(int(x) for x in pal[k]))
+        d.text((13, 12 * j), prompts[k][:28], fill=(255, 255, 255))
+    return np.asarray(im)

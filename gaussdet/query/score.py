@@ -1,0 +1,94 @@
+"""From a query's VASD column to a per-Gaussian selection (paper, supplementary B).
+
+1. Group score: the group's VASD value for the query class, ``score_norm="max"``
+   (divided by the group's largest class value, background included, as Open-YOLO 3D
+   normalises by the maximum; our default, chosen by measurement: see
+   benchmarks/vasd.py) or ``"sum"`` (the distribution normalised to sum 1).
+2. Gaussian score: its group's score, averaged over grouping levels.
+3. Scores below ``threshold`` (0.5) are set to 0; the map is min-max normalised over all
+   Gaussians, so the weakest kept group is not zeroed.
+4. A 3D bilateral filter over the 16 nearest neighbours (position, score):
+   w_ij = exp(-|x_i - x_j|^2 / 2 s_s^2) exp(-(s_i - s_j)^2 / 2 s_r^2), normalised;
+   s_s defaults to ``sigma_spatial_scale`` times the scene's median 16-NN distance.
+5. The selection is the filtered map >= ``select_threshold``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+from gaussdet.query.knn import NeighborIndex
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    threshold: float = 0.5
+    score_norm: str = "max"
+    bilateral: bool = True
+    sigma_spatial_scale: float = 1.0
+    sigma_spatial: float | None = None
+    sigma_range: float = 0.5
+    select_threshold: float = 0.5
+    topk: int | None = None  # a single K instead of the ensemble (ablation)
+
+    def __post_init__(self):
+        if self.score_norm not in ("max", "sum"):
+            raise ValueError("score_norm must be 'max' or 'sum'")
+
+
+@dataclass
+class QueryResult:
+    query: str
+    scores: np.ndarray  # [N] final (filtered) score in [0, 1]
+    selected: np.ndarray  # [N] bool
+    group_scores: dict  # level -> [G] score before thresholding
+
+
+def group_score(dist: np.ndarray, col: int, norm: str) -> np.ndarray:
+    """[G, 1 + C] distribution, class column -> [G] score in [0, 1]."""
+    v = dist[:, col]
+    if norm == "sum":
+        return v.copy()
+    mx = dist.max(1)
+    return np.divide(v, mx, out=np.zeros_like(v), where=mx > 0)
+
+
+def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.ndarray], col: int,
+                index: NeighborIndex | None, cfg: QueryConfig = QueryConfig()) -> QueryResult:
+    """Args:
+        levels: level -> [N] group ids; dists: level -> [G, 1 + C] VASD; col: the query's
+        column (1 + prompt index); index: the neighbour graph (None skips the filter).
+    """
+    n = len(next(iter(levels.values())))
+    s = np.zeros(n, np.float64)
+    gs = {}
+    for lv, ids in levels.items():
+        g = group_score(dists[lv], col, cfg.score_norm)
+        gs[lv] = g
+        s += np.where(ids >= 0, g[np.maximum(ids, 0)], 0.0)
+    s /= len(levels)
+    s[s < cfg.threshold] = 0.0
+    lo, hi = s.min(), s.max()
+    if hi <= 0:
+        raise GaussDetError(f"no instance group supports the query '{query}' (every score is below {cfg.threshold})")
+    s = (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
+    if cfg.bilateral and index is not None:
+        sigma_s = cfg.sigma_spatial if cfg.sigma_spatial is not None else cfg.sigma_spatial_scale * index.median_nn
+        s = bilateral_filter(s, index, sigma_s, cfg.sigma_range)
+    return QueryResult(query, s.astype(np.float32), s >= cfg.select_threshold, gs)
+
+
+def bilateral_filter(s: np.ndarray, index: NeighborIndex, sigma_s: float, sigma_r: float) -> np.ndarray:
+    """Filter only the rows that have a non-zero neighbour; all others stay 0."""
+    rows = index.rows_touching(np.nonzero(s > 0)[0])
+    out = np.zeros_like(s)
+    if len(rows) == 0:
+        return out
+    nb = index.idx[rows]
+    sn = s[nb]
+    w = np.exp(-index.dist2[rows] / (2 * sigma_s * sigma_s) - (sn - s[rows, None]) ** 2 / (2 * sigma_r * sigma_r))
+    out[rows] = (w * sn).sum(1) / w.sum(1)
+    return out

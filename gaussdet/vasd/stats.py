@@ -1,0 +1,151 @@
+"""Per-view validity, significance and visibility of every instance group."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gaussdet.errors import GaussDetError
+
+DEFAULT_KS = (20, 40, 60, 80, 120, 0)  # 0 = all views (|V|)
+
+
+@dataclass(frozen=True)
+class VASDConfig:
+    """Parameters of view filtering and VASD (paper defaults).
+
+    opacity_threshold / significance_threshold: a Gaussian votes in a view only above
+    both (0.1, 0.2); ks: the top-K ensemble, 0 meaning |V| (K > |V| clamps);
+    sbr: keep background votes (Semantic Background Regulariser);
+    occlusion_aware: significance from the full-scene render instead of the
+    isolated-groups render, so Gaussians hidden behind other objects do not vote.
+    """
+
+    opacity_threshold: float = 0.1
+    significance_threshold: float = 0.2
+    ks: tuple[int, ...] = DEFAULT_KS
+    sbr: bool = True
+    occlusion_aware: bool = False
+
+    def __post_init__(self):
+        if not self.ks or any(k < 0 for k in self.ks):
+            raise ValueError("ks must be non-empty, each >= 0 (0 = all views)")
+        if not (0 <= self.significance_threshold < 1 and 0 <= self.opacity_threshold < 1):
+            raise ValueError("thresholds must be in [0, 1)")
+
+
+@dataclass
+class ViewStats:
+    """For one grouping level. Per view v: ``gid[v]`` valid Gaussian indices, ``px[v]``,
+    ``py[v]`` floored centres (image pixels), ``sig[v]`` significance; ``visibility``
+    [V, G] s_iv; ``boxes`` [V, G, 4] the box of each group's valid footprints (for the
+    bbox baseline), NaN where invisible."""
+
+    level: str
+    view_names: list[str]
+    sizes: list[tuple[int, int]]
+    group_ids: np.ndarray
+    gid: list[np.ndarray]
+    px: list[np.ndarray]
+    py: list[np.ndarray]
+    sig: list[np.ndarray]
+    visibility: np.ndarray
+    boxes: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_groups(self) -> int:
+        return self.visibility.shape[1]
+
+
+def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASDConfig = VASDConfig(),
+                       progress: bool = True) -> ViewStats:
+    """One isolated-groups render per view (never one per group), then the filters.
+
+    Args:
+        st: SceneTensors of the scene; cameras: the views with label maps.
+        group_ids: [N] int group per Gaussian (-1 = none; such Gaussians never vote).
+    """
+    from gaussdet.render.rasterize import isolated_group_weights, rasterize
+    from gaussdet.render.view import camera_tensors
+
+    n = len(st)
+    gids = np.asarray(group_ids)
+    if gids.shape != (n,):
+        raise GaussDetError(f"group ids cover {len(gids)} Gaussians but the scene has {n}")
+    G = int(gids.max()) + 1 if (gids >= 0).any() else 0
+    if G == 0:
+        raise GaussDetError(f"level '{level}' has no instance groups")
+    gt = torch.as_tensor(gids)
+    sizes_g = np.bincount(gids[gids >= 0], minlength=G).astype(np.float64)
+    opaque = st.opacities.numpy() > cfg.opacity_threshold
+    out = ViewStats(level, [c.name for c in cameras], [(c.width, c.height) for c in cameras], gids,
+                    [], [], [], [], np.zeros((len(cameras), G), np.float32),
+                    np.full((len(cameras), G, 4), np.nan, np.float32),
+                    meta={"opacity_threshold": cfg.opacity_threshold,
+                          "significance_threshold": cfg.significance_threshold,
+                          "occlusion_aware": cfg.occlusion_aware})
+    for v, cam in enumerate(tqdm(cameras, desc=f"VASD: views (level {level})", unit="view", disable=not progress)):
+        vm, K = camera_tensors(cam)
+        if cfg.occlusion_aware:
+            r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
+            sig_all, m2, radii = r.max_weight, r.means2d, r.radii
+        else:
+            r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height)
+            sig_all, m2, radii = r.max_weight, r.means2d, r.radii
+        sig_all, m2, radii = sig_all.numpy(), m2.numpy(), radii.numpy()
+        inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
+        valid = opaque & (sig_all > cfg.significance_threshold) & inside & (radii > 0).all(1) & (gids >= 0)
+        idx = np.nonzero(valid)[0].astype(np.int32)
+        out.gid.append(idx)
+        out.px.append(np.floor(m2[idx, 0]).astype(np.int32))
+        out.py.append(np.floor(m2[idx, 1]).astype(np.int32))
+        out.sig.append(sig_all[idx].astype(np.float32))
+        gv = gids[idx]
+        out.visibility[v] = np.bincount(gv, minlength=G) / np.maximum(sizes_g, 1)
+        if len(idx):
+            ext = radii[idx]
+            x1, y1 = m2[idx, 0] - ext[:, 0], m2[idx, 1] - ext[:, 1]
+            x2, y2 = m2[idx, 0] + ext[:, 0], m2[idx, 1] + ext[:, 1]
+            bx = out.boxes[v]
+            for arr, col, fn in ((x1, 0, np.fmin), (y1, 1, np.fmin), (x2, 2, np.fmax), (y2, 3, np.fmax)):
+                tmp = np.full(G, np.nan)
+                fn.at(tmp, gv, arr)
+                bx[:, col] = tmp
+            bx[:, [0, 2]] = np.clip(bx[:, [0, 2]], 0, cam.width)
+            bx[:, [1, 3]] = np.clip(bx[:, [1, 3]], 0, cam.height)
+    return out
+
+
+def save_view_stats(path: str | Path, vs: ViewStats) -> None:
+    import json
+
+    from gaussdet.utils.atomic import save_npz
+
+    counts = np.array([len(a) for a in vs.gid], np.int64)
+    save_npz(path, level=np.array(vs.level), view_names=np.array(json.dumps(vs.view_names)),
+             sizes=np.array(vs.sizes, np.int32), group_ids=vs.group_ids.astype(np.int32), counts=counts,
+             gid=np.concatenate(vs.gid) if vs.gid else np.zeros(0, np.int32),
+             px=np.concatenate(vs.px) if vs.px else np.zeros(0, np.int32),
+             py=np.concatenate(vs.py) if vs.py else np.zeros(0, np.int32),
+             sig=np.concatenate(vs.sig) if vs.sig else np.zeros(0, np.float32),
+             visibility=vs.visibility, boxes=vs.boxes, meta=np.array(json.dumps(vs.meta)))
+
+
+def load_view_stats(path: str | Path) -> ViewStats:
+    import json
+
+    try:
+        z = np.load(path)
+        counts = z["counts"]
+        splits = np.cumsum(counts)[:-1]
+        return ViewStats(str(z["level"]), json.loads(str(z["view_names"])), [tuple(s) for s in z["sizes"].tolist()],
+                         z["group_ids"], np.split(z["gid"], splits), np.split(z["px"], splits),
+                         np.split(z["py"], splits), np.split(z["sig"], splits), z["visibility"], z["boxes"],
+                         json.loads(str(z["meta"])))
+    except (OSError, KeyError, ValueError) as e:
+        raise GaussDetError(f"not a VASD view-statistics file ({e})", path) from None
