@@ -113,6 +113,199 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _split(s: str | None) -> list[str]:
+    return [x.strip() for x in s.split(";") if x.strip()] if s else []
+
+
+def _prompts(args) -> list[str]:
+    if getattr(args, "prompts_file", None):
+        p = Path(args.prompts_file)
+        if not p.is_file():
+            raise GaussDetError("prompts file not found", p)
+        return [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+    return _split(args.prompts)
+
+
+def cmd_masks(args) -> int:
+    scene = _open_scene(args)
+    out = Path(args.out)
+    if args.import_dir:
+        from gaussdet.masks import load_masks
+        from gaussdet.masks.importer import import_language_features
+
+        n = import_language_features(args.import_dir, out, scene.cameras)
+        load_masks(out, scene.cameras, max_side=None)  # validates every file
+        print(f"imported {n} mask files from {args.import_dir} -> {out}")
+        return 0
+    if args.source == "classical":
+        from gaussdet.masks.classical import write_classical_masks
+
+        scene.check_images()
+        write_classical_masks(scene, out)
+    elif args.source == "sam":
+        from gaussdet.masks.sam import write_sam_masks
+
+        scene.check_images()
+        write_sam_masks(scene, out, checkpoint=args.checkpoint, model_type=args.model_type, device=args.device)
+    elif args.source == "simulated":
+        from gaussdet.synth.sources import simulated_masks
+
+        print("simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
+        simulated_masks(args.scene, out)
+    print(f"wrote masks for {len(scene.cameras)} views -> {out}")
+    return 0
+
+
+def cmd_group(args) -> int:
+    from gaussdet.grouping import importers
+    from gaussdet.grouping.groups import save_groups
+
+    scene = _open_scene(args)
+    out = Path(args.out)
+    n = len(scene.gaussians)
+    if args.import_laga or args.import_opengaussian or args.import_npy:
+        if args.import_laga:
+            g = importers.import_laga(args.import_laga, n)
+        elif args.import_opengaussian:
+            g = importers.import_opengaussian(args.import_opengaussian, n)
+        else:
+            g = importers.import_npy(args.import_npy, n)
+        save_groups(out / "groups.npz", g)
+    else:
+        from gaussdet.grouping.cluster import GroupConfig
+        from gaussdet.grouping.features import FeatureConfig
+        from gaussdet.grouping.pipeline import build_groups
+
+        if not args.masks:
+            raise GaussDetError("give --masks DIR (or --import-laga / --import-opengaussian / --import-npy)")
+        g, tm = build_groups(scene, args.masks, out, FeatureConfig(iterations=args.iterations,
+                             single_level=args.single_level, seed=args.seed), GroupConfig(assignment=args.assignment),
+                             args.mask_side, args.method, args.k, write_ply=args.group_ply)
+        print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in tm.items()))
+    if args.group_ply and (args.import_laga or args.import_opengaussian or args.import_npy):
+        from gaussdet.grouping.pipeline import write_group_ply
+
+        for lv, ids in g.levels.items():
+            write_group_ply(out / f"groups_{lv}.ply", scene.gaussians, ids)
+    print(f"wrote {out / 'groups.npz'}: " + ", ".join(f"level {k}: {g.num_groups(k)} groups" for k in g.levels))
+    return 0
+
+
+def _detector_opts(args) -> dict:
+    opts = {}
+    for k in ("model", "endpoint", "api_key", "threshold", "text_threshold", "nms_iou", "device", "concurrency",
+              "max_new_tokens"):
+        v = getattr(args, k, None)
+        if v is not None:
+            opts[k] = v
+    return opts
+
+
+def cmd_detect(args) -> int:
+    from gaussdet.detect import detect_scene, make_detector
+    from gaussdet.io.detections import write_coco
+
+    scene = _open_scene(args)
+    prompts = _prompts(args)
+    if not prompts:
+        raise GaussDetError("no prompts (give --prompts \"a;b;c\" or --prompts-file)")
+    opts = _detector_opts(args)
+    if args.detector == "simulated":
+        opts = {"scene_dir": args.scene, "seed": args.seed}
+    det_obj = make_detector(args.detector, **opts)
+    if det_obj.simulated:
+        print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
+    if not det_obj.simulated:
+        scene.check_images()
+    cache = Path(args.cache) if args.cache else Path(args.out).with_suffix("").parent / ".gaussdet_detect_cache"
+    det = detect_scene(scene, det_obj, prompts, cache)
+    write_coco(args.out, det)
+    n = sum(len(d) for d in det.images.values())
+    print(f"wrote {n} detections on {len(det.images)} images -> {args.out} "
+          f"({det.info.get('dropped_boxes', 0)} bad boxes dropped)")
+    if args.label_maps:
+        from gaussdet.labelmap import build_label_map, label_map_image
+        from gaussdet.utils.atomic import save_png
+
+        for cam in scene.cameras:
+            lm = build_label_map(det.images[cam.name], cam.width, cam.height)
+            img = scene.load_image(cam) if scene.images_dir else None
+            save_png(Path(args.label_maps) / f"{cam.name}.png", label_map_image(lm, prompts, img))
+        print(f"wrote label-map images -> {args.label_maps}")
+    return 0
+
+
+def _run_config(args):
+    from gaussdet.pipeline import RunConfig
+
+    labels = _split(args.labels)
+    vasd = {"sbr": not args.no_sbr, "occlusion_aware": args.occlusion_aware}
+    if args.topk is not None:
+        vasd["ks"] = [args.topk]
+    query = {"score_norm": args.score_norm}
+    if args.topk is not None:
+        query["topk"] = args.topk
+    opts = {"detector": _detector_opts(args)}
+    if args.mask_source == "sam":
+        opts["sam"] = {"checkpoint": args.checkpoint, "model_type": args.model_type}
+    return RunConfig(
+        scene=args.scene, labels=labels, queries=_split(args.queries) if args.queries else list(labels),
+        referring=_split(args.referring), images=args.images, iteration=args.iteration, ply=args.ply,
+        masks=args.masks, mask_source=args.mask_source, groups=args.groups, grouping=args.grouping,
+        single_level=args.single_level, group_iterations=args.iterations, detector=args.detector,
+        detector_options=opts, detections=args.detections, referring_detections=args.referring_detections,
+        views=args.views.split(",") if args.views else None, vasd=vasd, query=query, assign=args.assign,
+        seed=args.seed)
+
+
+def cmd_run(args) -> int:
+    from gaussdet.pipeline import Pipeline
+
+    cfg = _run_config(args)
+    if not cfg.masks and not cfg.mask_source and not cfg.groups:
+        raise GaussDetError("give --masks DIR, --mask-source sam|classical|simulated, or --groups FILE")
+    res = Pipeline(cfg, args.out).run()
+    n = len(res["results"])
+    print(f"answered {n} queries -> {args.out} (scores/, segments/, masks/, overlays/)")
+    for q, r in res["results"].items():
+        print(f"  {q}: {int(r.selected.sum())} Gaussians selected")
+    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
+    return 0
+
+
+def cmd_query(args) -> int:
+    import time
+
+    from gaussdet.query.engine import QueryEngine
+
+    eng = QueryEngine(args.out, {"select_threshold": args.threshold} if args.threshold is not None else None)
+    results = {}
+    for text in args.text:
+        t = time.perf_counter()
+        r = eng.answer(text)
+        dt = time.perf_counter() - t
+        results[text] = r
+        from gaussdet.eval.common import query_filename
+        from gaussdet.utils.atomic import save_npy
+
+        save_npy(Path(args.out) / "scores" / f"{query_filename(text)}.npy", r.scores)
+        print(f"{text}: {int(r.selected.sum())} Gaussians selected ({dt * 1000:.0f} ms)")
+    if args.segments or args.views:
+        pipe = eng.pipeline()
+        if args.segments:
+            from gaussdet.eval.common import query_filename
+            from gaussdet.io.gaussians import write_ply
+
+            for q, r in results.items():
+                write_ply(Path(args.out) / "segments" / f"{query_filename(q)}.ply", pipe.scene.gaussians.subset(r.selected))
+        if args.views:
+            from gaussdet.pipeline import render_query_masks
+
+            views = [c.name for c in pipe.scene.cameras] if args.views == "all" else args.views.split(",")
+            render_query_masks(pipe, results, views, Path(args.out) / "masks", Path(args.out) / "overlays")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from gaussdet.demo import run_demo
 
@@ -146,6 +339,90 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="small", help="tiny | small (default) | medium | cluttered")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("masks", help="2D instance masks (_s.npy) for every view")
+    _scene_args(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--source", default="classical", choices=["sam", "classical", "simulated"])
+    p.add_argument("--import", dest="import_dir", help="an existing language_features/ folder (LangSplat/LaGa/OpenGaussian)")
+    p.add_argument("--checkpoint", help="SAM checkpoint file (sam_vit_h_4b8939.pth)")
+    p.add_argument("--model-type", default="vit_h")
+    p.add_argument("--device", default=None)
+    p.set_defaults(func=cmd_masks)
+
+    p = sub.add_parser("group", help="instance groups (groups.npz) from masks, or imported")
+    _scene_args(p)
+    p.add_argument("--out", required=True, help="output folder (groups.npz)")
+    p.add_argument("--masks", help="folder of <view>_s.npy")
+    p.add_argument("--iterations", type=int, default=400)
+    p.add_argument("--mask-side", type=int, default=120, help="longest side of the training mask resolution")
+    p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
+    p.add_argument("--method", default="hdbscan", choices=["hdbscan", "kmeans"])
+    p.add_argument("--k", type=int, default=64, help="clusters for --method kmeans")
+    p.add_argument("--assignment", default="rendered", choices=["rendered", "feature"])
+    p.add_argument("--import-laga", help="LaGa model folder")
+    p.add_argument("--import-opengaussian", help="OpenGaussian model folder")
+    p.add_argument("--import-npy", help="a .npy of group ids")
+    p.add_argument("--group-ply", dest="group_ply", action="store_true", help="also write the scene coloured by group")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_group)
+
+    def det_opts(p):
+        p.add_argument("--detector", help="qwen, qwen-openai, owlv2, grounding-dino, yolo-world, simulated")
+        p.add_argument("--model", help="weights: a local path or a hub name")
+        p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai)")
+        p.add_argument("--api-key")
+        p.add_argument("--threshold", type=float)
+        p.add_argument("--text-threshold", type=float)
+        p.add_argument("--nms-iou", type=float)
+        p.add_argument("--device")
+        p.add_argument("--concurrency", type=int)
+        p.add_argument("--max-new-tokens", type=int)
+
+    p = sub.add_parser("detect", help="run a 2D detector over every view (cached, resumable)")
+    _scene_args(p)
+    det_opts(p)
+    p.add_argument("--prompts", help='"a;b;c"')
+    p.add_argument("--prompts-file")
+    p.add_argument("--out", required=True, help="COCO-style JSON")
+    p.add_argument("--cache", help="cache folder (default: next to --out)")
+    p.add_argument("--label-maps", help="also write coloured label maps over the images to this folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("run", help="the whole pipeline on a scene: masks, groups, detections, VASD, answers")
+    _scene_args(p)
+    det_opts(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--masks")
+    p.add_argument("--mask-source", choices=["sam", "classical", "simulated"])
+    p.add_argument("--checkpoint", help="SAM checkpoint (with --mask-source sam)")
+    p.add_argument("--model-type", default="vit_h")
+    p.add_argument("--groups", help="groups.npz or .npy of group ids")
+    p.add_argument("--detections", help="COCO detections of the labels")
+    p.add_argument("--referring-detections", help="COCO detections whose categories are the sentences")
+    p.add_argument("--labels", required=True, help='label space "a;b;c"')
+    p.add_argument("--queries", help='queries "a;b" (default: every label)')
+    p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
+    p.add_argument("--views", help="views for the mask PNGs (default: all)")
+    p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
+    p.add_argument("--single-level", action="store_true")
+    p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
+    p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
+    p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
+    p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
+    p.add_argument("--occlusion-aware", action="store_true", help="significance from the full-scene render")
+    p.add_argument("--score-norm", default="max", choices=["max", "sum"])
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("query", help="ask a processed OUT folder")
+    p.add_argument("out")
+    p.add_argument("text", nargs="+")
+    p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default 0.5)")
+    p.add_argument("--segments", action="store_true", help="write segments/<query>.ply")
+    p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
+    p.set_defaults(func=cmd_query)
 
     p = sub.add_parser("eval", help="score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol")
     esub = p.add_subparsers(dest="benchmark", required=True)

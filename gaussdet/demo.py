@@ -1,29 +1,140 @@
-"""``gaussdet demo``: the whole pipeline on a built-in synthetic scene."""
+"""``gaussdet demo``: the whole pipeline on a built-in synthetic scene, with a report.
+
+The detector and the 2D masks are the synthetic benchmark's SIMULATED sources (noisy
+boxes and SAM-like masks made from the ground truth): the demo needs no network and no
+model weights, and says so in its output and report.
+"""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
-from tqdm import tqdm
+import numpy as np
 
 
-def run_demo(out: str | Path, preset: str = "small", seed: int = 0) -> Path:
-    from gaussdet.contact import contact_sheet
-    from gaussdet.render.view import render_view, scene_tensors, to_uint8
+def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=None) -> Path:
+    from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
+    from gaussdet.pipeline import Pipeline, RunConfig
     from gaussdet.synth.scene import make_scene
-    from gaussdet.utils.atomic import save_png
+    from gaussdet.synth.write import write_scene
 
     out = Path(out)
     t0 = time.perf_counter()
-    print(f"gaussdet demo: building synthetic scene '{preset}' (seed {seed})")
-    scene = make_scene(preset, seed)
-    st = scene_tensors(scene.gaussians)
-    imgs = []
-    for cam in tqdm(scene.cameras, desc="rendering views", unit="view"):
-        img = to_uint8(render_view(st, cam).colors)
-        save_png(out / "views" / f"{cam.name}.png", img)
-        imgs.append(img)
-    save_png(out / "contact_sheet.png", contact_sheet(imgs, [c.name for c in scene.cameras]))
-    print(f"wrote {len(imgs)} views and {out / 'contact_sheet.png'} in {time.perf_counter() - t0:.1f} s")
+    timings = {}
+    print("gaussdet demo: detector and masks are SIMULATED from the synthetic ground truth "
+          "(no network, no model weights)")
+    scene_dir = out / "scene"
+    t = time.perf_counter()
+    if not (scene_dir / "gt" / "scene.json").is_file():
+        print(f"making synthetic scene '{preset}' (seed {seed}) -> {scene_dir}")
+        write_scene(make_scene(preset, seed), scene_dir)
+    timings["synthetic scene"] = time.perf_counter() - t
+    gt = json.loads((scene_dir / "gt" / "scene.json").read_text())
+    cats = gt["object_categories"]
+    sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+    cfg = RunConfig(scene=str(scene_dir), labels=cats, queries=cats, referring=sents, mask_source="simulated",
+                    detector="simulated", views=gt["eval_frames"], seed=seed)
+    pipe = Pipeline(cfg, out / "run")
+    res = pipe.run()
+    timings.update({f"pipeline: {k}": v for k, v in res["timings"].items()})
+    t = time.perf_counter()
+    table = run_variants(pipe, gt["eval_frames"], out / "ablations", scene_dir / "gt" / "lerf_ovs",
+                         scene_dir / "gt" / "ref_lerf", variants or DEFAULT_VARIANTS)
+    timings["evaluation and ablations"] = time.perf_counter() - t
+    report = write_report(out, pipe, res, table, timings, gt, preset, seed)
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s: report {report}")
+    g = table["gaussdet"]
+    print(f"GaussDet on the simulated benchmark: LeRF-OVS mIoU {g['lerf_ovs_miou']:.3f}, "
+          f"Ref-LeRF mIoU {g.get('ref_lerf_miou', float('nan')):.3f}")
     return out
+
+
+def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path:
+    from gaussdet.contact import contact_sheet
+    from gaussdet.eval.common import query_filename
+    from gaussdet.io.scene import read_image
+    from gaussdet.utils.atomic import save_png, write_json, write_text
+
+    fig = out / "figures"
+    fig.mkdir(parents=True, exist_ok=True)
+    run = out / "run"
+    # 1. overlays: the first eval frame, every category query
+    frame = gt["eval_frames"][0]
+    cam = pipe.scene.camera(frame)
+    rgb = pipe.scene.load_image(cam)
+    from gaussdet.pipeline import overlay
+
+    tiles, labels = [rgb], ["image"]
+    for q in pipe.cfg.queries:
+        m = read_image(run / "masks" / frame / f"{query_filename(q)}.png")[..., 0] > 127
+        tiles.append(overlay(rgb, m))
+        labels.append(q)
+    save_png(fig / "queries.png", contact_sheet(tiles, labels, thumb_width=240))
+    ref_tiles, ref_labels = [], []
+    for e in [e for e in gt["referring"] if e["frame"] == frame][:8]:
+        p = run / "masks" / frame / f"{query_filename(e['sentence'])}.png"
+        if p.is_file():
+            ref_tiles.append(overlay(rgb, read_image(p)[..., 0] > 127))
+            ref_labels.append(e["sentence"])
+    if ref_tiles:
+        save_png(fig / "referring.png", contact_sheet(ref_tiles, ref_labels, thumb_width=240))
+    vasd_plot(fig / "vasd.png", res, pipe)
+    rows = [(k, v.get("lerf_ovs_miou", float("nan")), v.get("ref_lerf_miou", float("nan")),
+             v.get("ref_lerf_miou_refersplat", float("nan"))) for k, v in table.items()]
+    names = {"gaussdet": "GaussDet (defaults)", "no-sbr": "no SBR", "topk-20": "single K = 20", "topk-0": "single K = all views",
+             "bbox": "GaussDet + bbox", "kmeans": "k-means groups", "occlusion-aware": "occlusion-aware significance",
+             "sum-norm": "sum-normalised group scores"}
+    md = [f"# GaussDet demo report", "",
+          f"Synthetic scene `{preset}` (seed {seed}): {len(pipe.scene.gaussians):,} Gaussians, "
+          f"{len(gt['objects'])} objects of {len(gt['object_categories'])} categories, {len(pipe.scene.cameras)} views, "
+          f"{len(gt['eval_frames'])} evaluation frames, {len(pipe.cfg.referring)} referring expressions.", "",
+          "**The detector and the 2D masks are SIMULATED** from the scene's ground truth (noisy boxes with misses, "
+          "false positives and class confusion; SAM-like masks with over- and under-segmentation). These numbers "
+          "measure GaussDet's 3D lifting on synthetic data, not a real detector on real scenes.", "",
+          "## Segmentation quality", "", "| variant | LeRF-OVS mIoU | Ref-LeRF mIoU | Ref-LeRF (ReferSplat-compatible) |",
+          "|---|---|---|---|"]
+    md += [f"| {names.get(k, k)} | {a:.3f} | {b:.3f} | {c:.3f} |" for k, a, b, c in rows]
+    md += ["", "## Queries on one view", "", f"![queries](figures/queries.png)", ""]
+    if ref_tiles:
+        md += ["## Referring expressions (zero-shot)", "", "![referring](figures/referring.png)", ""]
+    md += ["## VASD of some instance groups (level m)", "", "![vasd](figures/vasd.png)", "",
+           "## Timing (2-core CPU)", "", "| stage | seconds |", "|---|---|"]
+    md += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
+    md += ["", "Outputs: `run/scores/`, `run/segments/` (PLY, opens in any 3DGS viewer), `run/masks/`, `run/overlays/`."]
+    write_text(out / "report.md", "\n".join(md) + "\n")
+    write_json(out / "report.json", {"variants": table, "timings": timings, "preset": preset, "seed": seed,
+                                     "simulated_sources": True})
+    return out / "report.md"
+
+
+def vasd_plot(path: Path, res, pipe, n_groups: int = 6) -> None:
+    """Bar charts of the VASD of the largest groups (background first)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lv = "m" if "m" in res["vasd"] else next(iter(res["vasd"]))
+    v = res["vasd"][lv]
+    ids = res["groups"].levels[lv]
+    sizes = np.bincount(ids[ids >= 0], minlength=v.ensemble.shape[0])
+    fg = 1.0 - v.ensemble[:, 0]
+    objects = [g for g in np.argsort(-(fg * np.log1p(sizes))) if fg[g] > 0.3][: n_groups - 2]
+    backgrounds = [g for g in np.argsort(-sizes) if g not in objects][:2]
+    top = list(objects) + backgrounds
+    names = ["background"] + v.prompts
+    fig, axes = plt.subplots(2, (len(top) + 1) // 2, figsize=(4 * ((len(top) + 1) // 2), 6), squeeze=False)
+    for ax, g in zip(axes.flat, top):
+        d = v.ensemble[g]
+        ax.bar(range(len(names)), d, color=["#888888"] + ["#1A6566"] * len(v.prompts))
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"group {g} ({sizes[g]} Gaussians)", fontsize=9)
+    for ax in list(axes.flat)[len(top):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

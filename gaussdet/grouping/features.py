@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from gaussdet.errors import GaussDetError
 
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 
 LEVEL_PREFIX = {"s": 32, "m": 24, "l": 16}
 SEGMENTS = (16, 8, 8)

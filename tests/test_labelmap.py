@@ -1,0 +1,44 @@
+import numpy as np
+
+from gaussdet.io.detections import ImageDetections
+from gaussdet.labelmap import build_label_map, label_map_image
+
+
+def det(boxes, labels, w=20, h=10):
+    return ImageDetections(np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labels), np.zeros(len(labels)), w, h)
+
+
+def test_empty_view_is_all_background():
+    assert (build_label_map(ImageDetections.empty(20, 10), 20, 10) == -1).all()
+
+
+def test_nested_boxes_smaller_on_top_regardless_of_order():
+    for order in ([0, 1], [1, 0]):
+        boxes = np.array([[0, 0, 20, 10], [5, 2, 9, 6]])[order]
+        labels = np.array([0, 1])[order]
+        lm = build_label_map(det(boxes, labels), 20, 10)
+        assert (lm[2:6, 5:9] == 1).all() and lm[0, 0] == 0 and lm[8, 15] == 0
+
+
+def test_weight_is_height_plus_width_not_area():
+    # a: 10x1 (w+h = 11, area 10), b: 4x4 (w+h = 8, area 16): b is painted after a.
+    lm = build_label_map(det([[0, 2, 10, 3], [2, 0, 6, 4]], [0, 1]), 20, 10)
+    assert lm[2, 3] == 1 and lm[2, 8] == 0
+
+
+def test_equal_weights_keep_detection_order_and_border_clipping():
+    lm = build_label_map(det([[0, 0, 4, 4], [2, 2, 6, 6]], [0, 1]), 20, 10)
+    assert lm[3, 3] == 1  # same weight: stable order, the later box ends on top
+    lm = build_label_map(det([[-5, -5, 3.9, 3.9], [18.5, 8.2, 25, 14]], [0, 1]), 20, 10)
+    assert (lm[:3, :3] == 0).all() and lm[3, 3] == -1  # truncation, exclusive end
+    assert (lm[8:, 18:] == 1).all()  # touching the border: clipped
+
+
+def test_resolution_scaling():
+    lm = build_label_map(det([[10, 4, 20, 10]], [3], w=20, h=10), 10, 5)
+    assert (lm[2:, 5:] == 3).all() and (lm[:2] == -1).all()
+
+
+def test_debug_image():
+    img = label_map_image(build_label_map(det([[0, 0, 5, 5]], [0]), 20, 10), ["mug"], np.zeros((10, 20, 3), np.uint8))
+    assert img.shape == (10, 20, 3) and img[2, 2].any()

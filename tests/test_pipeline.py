@@ -1,0 +1,94 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.write import write_scene
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipe_scene")
+    write_scene(make_scene("tiny", seed=5), out, progress=False)
+    return out
+
+
+def run_args(scene, out, extra=()):
+    gt = json.loads((scene / "gt" / "scene.json").read_text())
+    labels = ";".join(gt["object_categories"])
+    sents = ";".join(dict.fromkeys(e["sentence"] for e in gt["referring"][:4]))
+    return [sys.executable, "-m", "gaussdet", "run", str(scene), "--out", str(out), "--mask-source", "simulated",
+            "--detector", "simulated", "--labels", labels, "--referring", sents, "--iterations", "60",
+            "--views", ",".join(gt["eval_frames"]), *extra]
+
+
+def outputs(out: Path) -> dict:
+    files = sorted(p for d in ("scores", "masks", "segments") for p in (out / d).rglob("*") if p.is_file())
+    return {str(p.relative_to(out)): p.read_bytes() for p in files}
+
+
+def test_interrupted_run_resumes_to_identical_outputs(scene, tmp_path):
+    ref = tmp_path / "ref"
+    r = subprocess.run(run_args(scene, ref), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "SIMULATED" in r.stdout  # the simulated sources say what they are
+    out = tmp_path / "out"
+    # Kill the run twice at different stages: during grouping, then during VASD.
+    for marker in ("instance_masks/done.key", "grouping/groups.npz.key"):
+        p = subprocess.Popen(run_args(scene, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        t0 = time.time()
+        while not (out / marker).exists() and p.poll() is None and time.time() - t0 < 300:
+            time.sleep(0.05)
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+        p.wait()
+    r = subprocess.run(run_args(scene, out), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = outputs(ref), outputs(out)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert all(a[k] == b[k] for k in a), [k for k in a if a[k] != b[k]][:5]
+    # no temporary files left behind
+    assert not [p for p in out.rglob("*.tmp*")]
+
+
+def test_query_command_and_errors(scene, tmp_path):
+    out = tmp_path / "q"
+    assert subprocess.run(run_args(scene, out), capture_output=True).returncode == 0
+    gt = json.loads((scene / "gt" / "scene.json").read_text())
+    cat = gt["object_categories"][0]
+    r = subprocess.run([sys.executable, "-m", "gaussdet", "query", str(out), cat, "--segments"], capture_output=True, text=True)
+    assert r.returncode == 0 and "Gaussians selected" in r.stdout, r.stderr
+    s = np.load(out / "scores" / f"{cat}.npy")
+    assert s.max() == pytest.approx(1.0, abs=1e-6) and (out / "segments" / f"{cat}.ply").is_file()
+    r = subprocess.run([sys.executable, "-m", "gaussdet", "query", str(tmp_path), cat], capture_output=True, text=True)
+    assert r.returncode == 2 and "no run.json" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("case", ["unknown_query", "empty_labels", "no_detector", "bad_detections", "unwritable"])
+def test_run_bad_input(scene, tmp_path, case):
+    args = run_args(scene, tmp_path / "o")
+    if case == "unknown_query":
+        args += ["--queries", "purple elephant"]
+    elif case == "empty_labels":
+        args[args.index("--labels") + 1] = " ; "
+    elif case == "no_detector":
+        i = args.index("--detector")
+        del args[i : i + 2]
+    elif case == "bad_detections":
+        (tmp_path / "d.json").write_text("{broken")
+        i = args.index("--detector")
+        args[i : i + 2] = ["--detections", str(tmp_path / "d.json")]
+    elif case == "unwritable":
+        (tmp_path / "file").write_text("x")
+        args[args.index("--out") + 1] = str(tmp_path / "file" / "sub")
+    r = subprocess.run(args, capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr[-1500:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("gaussdet: error:") and "Traceback" not in r.stderr

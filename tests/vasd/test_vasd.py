@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+import torch
+
+from gaussdet.io.cameras import Camera, intrinsics, look_at
+from gaussdet.io.detections import Detections, ImageDetections
+from gaussdet.io.gaussians import GaussianModel
+from gaussdet.render import isolated_group_weights, rasterize, scene_tensors
+from gaussdet.render.view import camera_tensors
+from gaussdet.vasd import VASDConfig, compute_view_stats, vasd_from_stats
+from gaussdet.vasd.vasd import aggregate
+
+
+def two_blobs(n=80, seed=0):
+    """Group 0: a blob at x=-0.5; group 1: a blob at x=+0.5, a little behind."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal([-0.5, 0, 0], 0.08, (n, 3))
+    b = rng.normal([0.5, 0, 0.3], 0.08, (n, 3))
+    means = np.concatenate([a, b])
+    m = GaussianModel.from_activated(means, np.full((2 * n, 3), 0.05), np.tile([1, 0, 0, 0], (2 * n, 1)),
+                                     np.full(2 * n, 0.9), rgb=np.full((2 * n, 3), 0.5))
+    return m, np.repeat([0, 1], n)
+
+
+def cams(k=5):
+    return [Camera(f"v{i}", look_at([np.sin(a) * 3, -3 * np.cos(a), 0.5], [0, 0, 0]), intrinsics(40, 40, 32, 24), 64, 48)
+            for i, a in enumerate(np.linspace(-0.4, 0.4, k))]
+
+
+def detections_left_right(cameras, left_label=0, right_label=1):
+    out = Detections(["mug", "bowl"])
+    for c in cameras:
+        out.images[c.name] = ImageDetections(np.array([[0, 0, 32, 48], [32, 0, 64, 48]], np.float32),
+                                             np.array([left_label, right_label]), np.ones(2, np.float32), 64, 48)
+    return out
+
+
+def test_stats_follow_the_definitions():
+    m, gids = two_blobs()
+    st = scene_tensors(m)
+    cs = cams(3)
+    vs = compute_view_stats(st, cs, gids, "0", VASDConfig(), progress=False)
+    vm, K = camera_tensors(cs[1])
+    iso = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, torch.as_tensor(gids), vm, K, 64, 48)
+    m2 = iso.means2d.numpy()
+    inside = (m2[:, 0] >= 0) & (m2[:, 0] < 64) & (m2[:, 1] >= 0) & (m2[:, 1] < 48)
+    valid = (iso.max_weight.numpy() > 0.2) & inside & (m.opacities > 0.1)
+    np.testing.assert_array_equal(vs.gid[1], np.nonzero(valid)[0])
+    np.testing.assert_array_equal(vs.px[1], np.floor(m2[valid, 0]).astype(int))
+    np.testing.assert_allclose(vs.visibility[1], [valid[gids == g].mean() for g in (0, 1)])
+
+
+def test_vasd_votes_sbr_and_topk():
+    m, gids = two_blobs()
+    cs = cams(5)
+    vs = compute_view_stats(scene_tensors(m), cs, gids, "0", progress=False)
+    det = detections_left_right(cs)
+    v = vasd_from_stats(vs, det)
+    assert v.ensemble.shape == (2, 3)
+    assert v.ensemble[0].argmax() == 1 and v.ensemble[1].argmax() == 2  # left blob -> mug, right -> bowl
+    np.testing.assert_allclose(v.ensemble.sum(1), 1.0)
+    # Background votes: only the left box -> the right group votes background.
+    bg = Detections(["mug", "bowl"], {c.name: ImageDetections(np.array([[0, 0, 32, 48]], np.float32), np.array([0]),
+                                                              np.ones(1, np.float32), 64, 48) for c in cs})
+    v2 = vasd_from_stats(vs, bg)
+    assert v2.ensemble[1, 0] > 0.9
+    v3 = vasd_from_stats(vs, bg, VASDConfig(sbr=False))
+    assert v3.ensemble[1].sum() == 0.0  # nothing but background: an empty distribution without SBR
+
+
+def test_aggregate_topk_ranks_views_by_visibility_and_clamps():
+    votes = np.zeros((3, 1, 3))
+    votes[0, 0] = [0, 1, 0]  # view 0: class a
+    votes[1, 0] = [0, 0, 5]  # view 1: class b, most visible
+    votes[2, 0] = [1, 0, 0]
+    vis = np.array([[0.5], [0.9], [0.1]])
+    out = aggregate(votes, vis, (1, 2, 120))
+    np.testing.assert_allclose(out[0, 0], [0, 0, 1])  # top-1 = view 1
+    np.testing.assert_allclose(out[1, 0], [0, 1 / 6, 5 / 6])  # top-2 = views 1 and 0
+    np.testing.assert_allclose(out[2, 0], [1 / 7, 1 / 7, 5 / 7])  # K > |V| clamps to all views
+
+
+def test_isolated_significance_ignores_occluders_occlusion_aware_does_not():
+    m, gids = two_blobs()
+    # put group 1 exactly behind group 0 for the centre camera
+    m.means[gids == 1] = m.means[gids == 0] + [0, 0, 0.0]
+    m.means[gids == 1, 1] += 1.0  # behind along the view direction (camera looks along +y)
+    cs = [Camera("c", look_at([-0.5, -3, 0], [-0.5, 0, 0]), intrinsics(60, 60, 32, 24), 64, 48)]
+    st = scene_tensors(m)
+    iso = compute_view_stats(st, cs, gids, "0", VASDConfig(), progress=False)
+    occ = compute_view_stats(st, cs, gids, "0", VASDConfig(occlusion_aware=True), progress=False)
+    alone = compute_view_stats(scene_tensors(m.subset(gids == 1)), cs, np.zeros(80, int), "0", progress=False)
+    assert iso.visibility[0, 1] == pytest.approx(alone.visibility[0, 0])  # as if rendered alone
+    assert iso.visibility[0, 1] > 0.1 and occ.visibility[0, 1] < iso.visibility[0, 1] / 2
