@@ -50,3 +50,38 @@ def _simulated(scene_dir=None, **kw):
     if scene_dir is None:
         raise GaussDetError("the simulated detector needs a synthetic scene (made by 'gaussdet synth')")
     return SimulatedDetector(scene_dir, **kw)
+
+
+@register("qwen")
+def _qwen(**kw):
+    from gaussdet.detect.qwen import QwenDetector
+
+    return QwenDetector(**kw)
+
+
+@register("qwen-openai")
+def _qwen_openai(**kw):
+    from gaussdet.detect.qwen import QwenOpenAIDetector
+
+    return QwenOpenAIDetector(**kw)
+
+
+@register("owlv2")
+def _owlv2(**kw):
+    from gaussdet.detect.hf_open import Owlv2Detector
+
+    return Owlv2Detector(**kw)
+
+
+@register("grounding-dino")
+def _gdino(**kw):
+    from gaussdet.detect.hf_open import GroundingDinoDetector
+
+    return GroundingDinoDetector(**kw)
+
+
+@register("yolo-world")
+def _yolo(**kw):
+    from gaussdet.detect.hf_open import YoloWorldDetector
+
+    return YoloWorldDetector(**kw)

@@ -1,0 +1,250 @@
+"""Qwen2.5-VL grounding: the paper's prompt, tolerant reply parsing, coordinate mapping.
+
+The model answers with boxes in the pixels of its *resized input* (``smart_resize``
+to multiples of 28), so boxes are mapped back to the original image with separate x and
+y scales taken from the processor's ``image_grid_thw`` (grid in 14-px patches).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import zlib
+
+import numpy as np
+
+from gaussdet.detect.base import Detector, _clean_boxes
+from gaussdet.errors import GaussDetError
+from gaussdet.io.detections import ImageDetections
+
+# Supplementary B, verbatim.
+PROMPT = ("Detect the objects corresponding to the following description if present: '{target_str}'. "
+          "Output the results as a JSON list where each item has a key 'bbox_2d' and a value being the bounding box "
+          "coordinates.")
+
+
+def qwen_prompt(target: str) -> str:
+    return PROMPT.format(target_str=target)
+
+
+_FENCE = re.compile(r"```(?:json)?\s*(.*?)```", re.S)
+
+
+def parse_qwen_reply(text: str) -> tuple[list[list[float]], int]:
+    """Boxes from a reply (fenced or bare JSON, a list or one object, trailing text,
+    items without ``bbox_2d`` or with bad values skipped). Returns (boxes, n_bad)."""
+    cands = _FENCE.findall(text) + [text]
+    items = None
+    for c in cands:
+        c = c.strip()
+        for start, end in (("[", "]"), ("{", "}")):
+            i, j = c.find(start), c.rfind(end)
+            if i < 0 or j <= i:
+                continue
+            try:
+                val = json.loads(c[i : j + 1])
+            except json.JSONDecodeError:
+                continue
+            # accept an object, or a list holding objects (not a bare coordinate list)
+            if isinstance(val, dict) or (isinstance(val, list) and any(isinstance(v, dict) for v in val)):
+                items = val
+                break
+        if items is not None:
+            break
+    if items is None:
+        # last resort (e.g. a reply cut off mid-list): bbox_2d arrays anywhere in the text
+        found = re.findall(r'"?bbox_2d"?\s*:\s*\[([^\]]*)\]', text)
+        items = [{"bbox_2d": [v for v in f.split(",")]} for f in found]
+    if isinstance(items, dict):
+        items = [items]
+    boxes, bad = [], 0
+    for it in items if isinstance(items, list) else []:
+        b = it.get("bbox_2d") if isinstance(it, dict) else None
+        try:
+            v = [float(x) for x in b]
+            if len(v) != 4 or not all(math.isfinite(x) for x in v):
+                raise ValueError
+            boxes.append(v)
+        except (TypeError, ValueError):
+            bad += 1
+    return boxes, bad
+
+
+def smart_resize(h: int, w: int, factor: int = 28, min_pixels: int = 3136, max_pixels: int = 12845056) -> tuple[int, int]:
+    """qwen-vl-utils' resize rule: sides rounded to multiples of ``factor``, area in range."""
+    hb = max(factor, round(h / factor) * factor)
+    wb = max(factor, round(w / factor) * factor)
+    if hb * wb > max_pixels:
+        beta = math.sqrt(h * w / max_pixels)
+        hb = math.floor(h / beta / factor) * factor
+        wb = math.floor(w / beta / factor) * factor
+    elif hb * wb < min_pixels:
+        beta = math.sqrt(min_pixels / (h * w))
+        hb = math.ceil(h * beta / factor) * factor
+        wb = math.ceil(w * beta / factor) * factor
+    return hb, wb
+
+
+def map_boxes(boxes, input_hw: tuple[int, int], orig_hw: tuple[int, int]) -> np.ndarray:
+    """Boxes in model-input pixels -> original pixels (separate x and y scales)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    sy, sx = orig_hw[0] / input_hw[0], orig_hw[1] / input_hw[1]
+    return b * [sx, sy, sx, sy]
+
+
+def shuffled(prompts: list[str], image_name: str, seed: int) -> list[int]:
+    """The per-image class order (paper: shuffled per image to avoid order bias)."""
+    rng = np.random.default_rng([seed, zlib.crc32(image_name.encode())])
+    return rng.permutation(len(prompts)).tolist()
+
+
+class QwenDetector(Detector):
+    """Qwen2.5-VL-Instruct through transformers; one prompt per class, all boxes kept."""
+
+    def __init__(self, model: str = "Qwen/Qwen2.5-VL-7B-Instruct", device: str | None = None,
+                 max_new_tokens: int = 512, seed: int = 0, min_pixels: int | None = None,
+                 max_pixels: int | None = None, model_obj=None, processor=None, **_):
+        super().__init__("qwen", {"model": str(model), "max_new_tokens": max_new_tokens, "seed": seed,
+                                  "min_pixels": min_pixels, "max_pixels": max_pixels})
+        self.max_new_tokens, self.seed = max_new_tokens, seed
+        if model_obj is None:
+            try:
+                import torch
+                from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+            except ImportError:
+                raise GaussDetError("the qwen detector needs transformers: pip install 'gaussdet[detectors]'") from None
+            kw = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v}
+            try:
+                processor = AutoProcessor.from_pretrained(model, **kw)
+                model_obj = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+                    model, torch_dtype="auto", device_map=device or ("auto" if torch.cuda.is_available() else None))
+            except (OSError, ValueError) as e:
+                raise GaussDetError(f"cannot load Qwen2.5-VL from '{model}' ({type(e).__name__}: {e})") from None
+        self.model, self.processor = model_obj.eval(), processor
+        self.last_dropped = 0
+
+    def generate(self, image: np.ndarray, target: str) -> tuple[str, tuple[int, int]]:
+        import torch
+        from PIL import Image
+
+        pil = Image.fromarray(image)
+        messages = [{"role": "user", "content": [{"type": "image", "image": pil},
+                                                 {"type": "text", "text": qwen_prompt(target)}]}]
+        text = self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        inputs = self.processor(text=[text], images=[pil], padding=True, return_tensors="pt").to(self.model.device)
+        with torch.no_grad():
+            out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
+        reply = self.processor.batch_decode(out[:, inputs["input_ids"].shape[1]:], skip_special_tokens=True)[0]
+        t, gh, gw = (int(x) for x in inputs["image_grid_thw"][0])
+        return reply, (gh * 14, gw * 14)
+
+    def detect(self, image, prompts, image_name=""):
+        h, w = image.shape[:2]
+        boxes, labels = [], []
+        bad = 0
+        for i in shuffled(prompts, image_name, self.seed):
+            reply, input_hw = self.generate(image, prompts[i])
+            bx, nb = parse_qwen_reply(reply)
+            bad += nb
+            for b in map_boxes(bx, input_hw, (h, w)):
+                boxes.append(b)
+                labels.append(i)
+        log = {"dropped_boxes": bad}
+        d = _clean_boxes(boxes, labels, None, w, h, log)
+        self.last_dropped = log["dropped_boxes"]
+        return d
+
+
+class QwenOpenAIDetector(Detector):
+    """The same prompting against an OpenAI-compatible server (vLLM, SGLang).
+
+    The server resizes like the HF processor; the client reproduces ``smart_resize``
+    with the server's ``min_pixels``/``max_pixels`` (defaults of the Qwen2.5-VL
+    processor) to map boxes back. Requests: bounded concurrency, retries with
+    exponential backoff, a timeout per request.
+    """
+
+    def __init__(self, endpoint: str | None = None, model: str = "Qwen/Qwen2.5-VL-7B-Instruct", api_key: str | None = None,
+                 concurrency: int = 8, retries: int = 4, timeout: float = 120.0, max_new_tokens: int = 512,
+                 seed: int = 0, min_pixels: int = 3136, max_pixels: int = 12845056, **_):
+        if not endpoint:
+            raise GaussDetError("qwen-openai needs --endpoint (e.g. http://localhost:8000/v1)")
+        super().__init__("qwen-openai", {"endpoint": endpoint, "model": model, "max_new_tokens": max_new_tokens,
+                                         "seed": seed, "min_pixels": min_pixels, "max_pixels": max_pixels})
+        self.endpoint = endpoint.rstrip("/")
+        if not self.endpoint.endswith("/chat/completions"):
+            self.endpoint += "/chat/completions"
+        self.model_name, self.api_key = model, api_key
+        self.concurrency, self.retries, self.timeout = max(1, int(concurrency)), int(retries), float(timeout)
+        self.max_new_tokens, self.seed = max_new_tokens, seed
+        self.min_pixels, self.max_pixels = min_pixels, max_pixels
+        self.last_dropped = 0
+
+    def _request(self, image_b64: str, target: str) -> str:
+        import time
+        import urllib.error
+        import urllib.request
+
+        body = json.dumps({"model": self.model_name, "temperature": 0.0, "max_tokens": self.max_new_tokens,
+                           "messages": [{"role": "user", "content": [
+                               {"type": "image_url", "image_url": {"url": f"data:image/png;base64,{image_b64}"}},
+                               {"type": "text", "text": qwen_prompt(target)}]}]}).encode()
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        delay = 0.5
+        for attempt in range(self.retries + 1):
+            try:
+                req = urllib.request.Request(self.endpoint, data=body, headers=headers, method="POST")
+                with urllib.request.urlopen(req, timeout=self.timeout) as r:
+                    return json.loads(r.read())["choices"][0]["message"]["content"] or ""
+            except urllib.error.HTTPError as e:
+                if e.code < 500 and e.code != 429:
+                    raise GaussDetError(f"server refused the request (HTTP {e.code}: {e.reason})", self.endpoint) from None
+                err = f"HTTP {e.code}"
+            except (urllib.error.URLError, TimeoutError, ConnectionError, OSError, KeyError, ValueError) as e:
+                err = f"{type(e).__name__}: {e}"
+            if attempt < self.retries:
+                time.sleep(delay)
+                delay *= 2
+        raise GaussDetError(f"no answer after {self.retries + 1} tries ({err})", self.endpoint)
+
+    def detect(self, image, prompts, image_name=""):
+        return self.detect_many([(image, image_name)], prompts)[0]
+
+    def detect_many(self, items: list[tuple[np.ndarray, str]], prompts: list[str]) -> list[ImageDetections]:
+        """Many images at once: all (image, prompt) requests in flight, ``concurrency`` at a time."""
+        import base64
+        import io
+        from concurrent.futures import ThreadPoolExecutor
+
+        from PIL import Image
+
+        jobs = []
+        for k, (img, name) in enumerate(items):
+            buf = io.BytesIO()
+            Image.fromarray(img).save(buf, format="PNG")
+            b64 = base64.b64encode(buf.getvalue()).decode()
+            for i in shuffled(prompts, name, self.seed):
+                jobs.append((k, i, b64))
+        with ThreadPoolExecutor(self.concurrency) as ex:
+            replies = list(ex.map(lambda j: self._request(j[2], prompts[j[1]]), jobs))
+        out = []
+        self.last_dropped = 0
+        for k, (img, _) in enumerate(items):
+            h, w = img.shape[:2]
+            input_hw = smart_resize(h, w, 28, self.min_pixels, self.max_pixels)
+            boxes, labels, bad = [], [], 0
+            for (kk, i, _), rep in zip(jobs, replies):
+                if kk != k:
+                    continue
+                bx, nb = parse_qwen_reply(rep)
+                bad += nb
+                for b in map_boxes(bx, input_hw, (h, w)):
+                    boxes.append(b)
+                    labels.append(i)
+            log = {"dropped_boxes": bad}
+            out.append(_clean_boxes(boxes, labels, None, w, h, log))
+            self.last_dropped += log["dropped_boxes"]
+        return out

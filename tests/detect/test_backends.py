@@ -1,0 +1,158 @@
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import pytest
+
+from gaussdet.detect import make_detector
+from gaussdet.detect.qwen import PROMPT, map_boxes, parse_qwen_reply, qwen_prompt, shuffled, smart_resize
+from gaussdet.errors import GaussDetError
+from tests.detect import tiny_models
+
+
+def image(h=60, w=80, seed=0):
+    return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
+
+
+def test_paper_prompt_verbatim():
+    assert qwen_prompt("the red mug") == (
+        "Detect the objects corresponding to the following description if present: 'the red mug'. "
+        "Output the results as a JSON list where each item has a key 'bbox_2d' and a value being the bounding box "
+        "coordinates.")
+    assert "{target_str}" in PROMPT
+
+
+@pytest.mark.parametrize("reply,boxes,bad", [
+    ('```json\n[{"bbox_2d": [1, 2, 30, 40], "label": "mug"}]\n```', [[1, 2, 30, 40]], 0),
+    ('[{"bbox_2d": [1, 2, 30, 40]}, {"label": "x"}] and some text', [[1, 2, 30, 40]], 1),
+    ('Sure! {"bbox_2d": [5, 5, 9, 9]}', [[5, 5, 9, 9]], 0),
+    ('```json\n[{"bbox_2d": [1, 2, "nan", 4]}, {"bbox_2d": [0, 0, 3]}]\n```', [], 2),
+    ("I see no such object.", [], 0),
+    ('```json\n[{"bbox_2d": [10, 20, 30, 40]},\n {"bbox_2d": [1, 1, 2, 2]}', [[10, 20, 30, 40], [1, 1, 2, 2]], 0),
+])
+def test_parse_canned_replies(reply, boxes, bad):
+    b, nb = parse_qwen_reply(reply)
+    assert b == boxes and nb == bad
+
+
+def test_coordinate_mapping_and_smart_resize():
+    assert smart_resize(728, 986) == (728, 980)  # the notes' verified LeRF example
+    assert smart_resize(968, 1296, max_pixels=1280 * 28 * 28) == (840, 1148)
+    # separate x / y scales: input 980x728 for a 986x728 image
+    np.testing.assert_allclose(map_boxes([[98, 72.8, 196, 145.6]], (728, 980), (728, 986)),
+                               [[98.6, 72.8, 197.2, 145.6]], rtol=1e-6)
+    assert sorted(shuffled(["a", "b", "c"], "f1", 0)) == [0, 1, 2]
+    assert shuffled(["a", "b", "c", "d", "e"], "f1", 0) == shuffled(["a", "b", "c", "d", "e"], "f1", 0)
+
+
+def test_qwen_tiny_model_real_path():
+    pytest.importorskip("transformers")
+    from gaussdet.detect.qwen import QwenDetector
+
+    try:
+        import torchvision  # noqa: F401
+    except ImportError:
+        pytest.skip("transformers' Qwen2.5-VL processor needs torchvision, which cannot be installed beside the "
+                    "CPU torch wheel on this machine; parser and coordinate mapping are tested on canned replies")
+    model, proc = tiny_models.tiny_qwen25vl()
+    det = QwenDetector(model_obj=model, processor=proc, max_new_tokens=4)
+    reply, input_hw = det.generate(image(70, 90), "the red mug")
+    assert isinstance(reply, str) and input_hw[0] % 28 == 0 and input_hw[1] % 28 == 0
+    d = det.detect(image(70, 90), ["mug", "bowl"], "frame_1")  # random weights: garbage text, no boxes, no crash
+    assert d.boxes.shape[1] == 4 and np.isnan(d.scores).all()
+    # canned reply through the same mapping: a box in input pixels lands in original pixels
+    det.generate = lambda img, t: ('```json\n[{"bbox_2d": [0, 0, %d, %d]}]\n```' % input_hw[::-1], input_hw)
+    d = det.detect(image(70, 90), ["mug"], "f")
+    np.testing.assert_allclose(d.boxes, [[0, 0, 90, 70]], atol=1e-4)
+
+
+def test_owlv2_tiny_model_from_local_path(tmp_path):
+    pytest.importorskip("transformers")
+    path = tiny_models.tiny_owlv2(tmp_path / "owl")
+    det = make_detector("owlv2", model=str(path), threshold=0.0)
+    with pytest.warns(UserWarning, match="truncated"):
+        d = det.detect(image(50, 70), ["a red mug", "the apple on top of the blue book next to the bowl"])
+    assert len(d) > 0 and d.boxes.shape[1] == 4
+    assert (d.boxes[:, [0, 2]] <= 70).all() and (d.boxes[:, [1, 3]] <= 50).all() and (d.boxes >= 0).all()
+    assert set(d.labels.tolist()) <= {0, 1} and np.isfinite(d.scores).all()
+    # class-wise NMS: no two kept boxes of a class overlap more than the IoU threshold
+    from gaussdet.synth.check import box_iou
+
+    for c in (0, 1):
+        b = d.boxes[d.labels == c].astype(np.float64)
+        if len(b) > 1:
+            iou = box_iou(b, b)
+            assert (iou[~np.eye(len(b), dtype=bool)] <= 0.3 + 1e-6).all()
+
+
+def test_grounding_dino_tiny_model_from_local_path(tmp_path):
+    pytest.importorskip("transformers")
+    path = tiny_models.tiny_grounding_dino(tmp_path / "gd")
+    det = make_detector("grounding-dino", model=str(path), threshold=0.0, text_threshold=0.0)
+    d = det.detect(image(60, 90), ["red mug", "toy car"])
+    assert d.boxes.shape[1] == 4 and set(d.labels.tolist()) <= {0, 1}
+    assert det.match("Red Mug", ["red mug", "toy car"]) == 0 and det.match("zzz", ["red mug"]) == -1
+
+
+def test_missing_weights_is_a_clear_error(tmp_path):
+    pytest.importorskip("transformers")
+    with pytest.raises(GaussDetError, match="cannot load OWLv2"):
+        make_detector("owlv2", model=str(tmp_path / "nowhere"))
+    with pytest.raises(GaussDetError, match="unknown detector"):
+        make_detector("yolo-v99")
+
+
+class _Handler(BaseHTTPRequestHandler):
+    delay = 0.0
+    replies = []
+    calls = []
+
+    def do_POST(self):
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        text = body["messages"][0]["content"][1]["text"]
+        type(self).calls.append(text)
+        if "fail-once" in text and text not in type(self).replies:
+            type(self).replies.append(text)
+            self.send_response(503)
+            self.end_headers()
+            return
+        time.sleep(type(self).delay)
+        content = '```json\n[{"bbox_2d": [28, 28, 56, 84]}]\n```'
+        out = json.dumps({"choices": [{"message": {"content": content}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(out)))
+        self.end_headers()
+        self.wfile.write(out)
+
+    def log_message(self, *a):
+        pass
+
+
+@pytest.fixture
+def server():
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    _Handler.calls.clear()
+    _Handler.replies.clear()
+    yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
+    srv.shutdown()
+
+
+def test_openai_endpoint_client(server):
+    det = make_detector("qwen-openai", endpoint=server, concurrency=4, retries=2)
+    img = image(112, 140)  # smart_resize keeps 112x140
+    outs = det.detect_many([(img, "a"), (img, "b")], ["mug", "fail-once bowl"])
+    assert len(_Handler.calls) == 5  # 2 images x 2 prompts + 1 retry after a 503
+    for d in outs:
+        assert len(d) == 2
+        np.testing.assert_allclose(d.boxes[0], [28, 28, 56, 84])
+
+
+def test_openai_endpoint_unreachable_is_clear():
+    det = make_detector("qwen-openai", endpoint="http://127.0.0.1:9/v1", retries=0, timeout=2)
+    with pytest.raises(GaussDetError, match="no answer after 1 tries"):
+        det.detect(image(), ["mug"])

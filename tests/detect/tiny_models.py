@@ -1,0 +1,126 @@
+"""Tiny randomly initialised detectors built from configs (no downloads), saved with
+``save_pretrained`` so the backends' real loading code reads them from a local path."""
+
+import json
+import string
+from pathlib import Path
+
+import torch
+
+
+def _soften(model, factor=0.05):
+    """Shrink random weights so logits and box sizes do not saturate (degenerate
+    zero-size boxes and zero scores would test nothing)."""
+    with torch.no_grad():
+        for p in model.parameters():
+            p.mul_(factor)
+
+
+def tiny_owlv2(path: Path) -> Path:
+    from transformers import CLIPTokenizer, Owlv2Config, Owlv2ForObjectDetection, Owlv2ImageProcessor, Owlv2Processor
+
+    chars = list(string.ascii_lowercase + string.digits + " '.,-")
+    # OWL marks a text query valid when its first token id is > 0 (real CLIP: BOS = 49406),
+    # so id 0 goes to a filler token, not to <|startoftext|>.
+    vocab = {"!": 0, "<|startoftext|>": 1, "<|endoftext|>": 2}
+    for c in chars:
+        for v in (c, c + "</w>"):
+            vocab.setdefault(v, len(vocab))
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "vocab.json").write_text(json.dumps(vocab))
+    (path / "merges.txt").write_text("#version: 0.2\n")
+    tok = CLIPTokenizer(str(path / "vocab.json"), str(path / "merges.txt"), pad_token="<|endoftext|>")
+    tok.model_max_length = 16
+    torch.manual_seed(0)
+    cfg = Owlv2Config(text_config=dict(vocab_size=len(tok), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                                       num_attention_heads=4, max_position_embeddings=16, bos_token_id=1, eos_token_id=2,
+                                       pad_token_id=2),
+                      vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_attention_heads=4,
+                                         image_size=64, patch_size=16), projection_dim=32)
+    model = Owlv2ForObjectDetection(cfg).eval()
+    _soften(model)
+    proc = Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": 64, "width": 64}), tokenizer=tok)
+    model.save_pretrained(path)
+    proc.save_pretrained(path)
+    return path
+
+
+def tiny_grounding_dino(path: Path) -> Path:
+    from transformers import (BertTokenizer, GroundingDinoConfig, GroundingDinoForObjectDetection,
+                              GroundingDinoImageProcessor, GroundingDinoProcessor, SwinConfig)
+
+    words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "a", "red", "mug", "bowl", "the", "toy", "car", "apple",
+             "on", "of", "top", "book", "blue"]
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "vocab.txt").write_text("\n".join(words) + "\n")
+    tok = BertTokenizer(str(path / "vocab.txt"))
+    torch.manual_seed(0)
+    cfg = GroundingDinoConfig(
+        d_model=32, encoder_layers=1, decoder_layers=2, encoder_attention_heads=4, decoder_attention_heads=4,
+        encoder_ffn_dim=8, decoder_ffn_dim=8, num_queries=10, num_feature_levels=4, encoder_n_points=2,
+        decoder_n_points=2, max_text_len=32, use_timm_backbone=False,
+        backbone_config=SwinConfig(window_size=7, embed_dim=8, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1],
+                                   image_size=98, out_indices=[2, 3, 4]),
+        text_config=dict(model_type="bert", vocab_size=len(words), hidden_size=8, num_hidden_layers=1,
+                         num_attention_heads=2, intermediate_size=8, max_position_embeddings=64))
+    model = GroundingDinoForObjectDetection(cfg).eval()
+    _soften(model)
+    proc = GroundingDinoProcessor(image_processor=GroundingDinoImageProcessor(size={"shortest_edge": 98,
+                                                                                   "longest_edge": 160}), tokenizer=tok)
+    model.save_pretrained(path)
+    proc.save_pretrained(path)
+    return path
+
+
+CHAT_TEMPLATE = (
+    "{% for m in messages %}<|im_start|>{{ m['role'] }}\n"
+    "{% if m['content'] is string %}{{ m['content'] }}{% else %}{% for c in m['content'] %}"
+    "{% if c['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>{% elif c['type'] == 'text' %}"
+    "{{ c['text'] }}{% endif %}{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
+    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}")
+
+
+def tiny_qwen25vl():
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration,
+                              Qwen2_5_VLProcessor)
+
+    try:  # transformers >= 5 names the PIL (torchvision-free) image processor explicitly
+        from transformers import Qwen2VLImageProcessorPil as Qwen2VLImageProcessor
+    except ImportError:
+        from transformers import Qwen2VLImageProcessor
+
+    specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
+                "<|video_pad|>", "[UNK]"]
+    words = specials + ["user", "assistant", "\n"] + [f"w{i}" for i in range(40)]
+    vocab = {w: i for i, w in enumerate(words)}
+    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
+    tk.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token="<|endoftext|>",
+                                  eos_token="<|im_end|>", additional_special_tokens=specials)
+    ids = {s: tok.convert_tokens_to_ids(s) for s in specials}
+    proc = Qwen2_5_VLProcessor(image_processor=Qwen2VLImageProcessor(min_pixels=4 * 28 * 28, max_pixels=64 * 28 * 28,
+                                                                     patch_size=14, merge_size=2, temporal_patch_size=2),
+                               tokenizer=tok, video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
+    torch.manual_seed(0)
+    cfg = Qwen2_5_VLConfig(
+        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, tie_word_embeddings=True,
+                         rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [2, 1, 1]},
+                         bos_token_id=ids["<|im_start|>"], eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"]),
+        vision_config=dict(depth=2, hidden_size=32, intermediate_size=32, num_heads=4, out_hidden_size=32, patch_size=14,
+                           spatial_merge_size=2, temporal_patch_size=2, window_size=112, fullatt_block_indexes=[1]),
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    return Qwen2_5_VLForConditionalGeneration(cfg).eval(), proc
+
+
+def _video_processor():
+    """The Qwen video processor needs torchvision, which cannot sit beside the CPU torch
+    wheel here; images never use it, so None is passed when it cannot be built."""
+    try:
+        from transformers import Qwen2VLVideoProcessor
+
+        return Qwen2VLVideoProcessor()
+    except ImportError:
+        return None
