@@ -1,0 +1,37 @@
+import numpy as np
+
+from gaussdet.masks.langsplat import write_mask_file
+from gaussdet.masks.sam import levels_from_multimask, masks_update, stability_score
+
+
+def square(h, w, y0, y1, x0, x1):
+    m = np.zeros((h, w), bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def test_masks_update_overlap_and_containment():
+    a = square(40, 40, 0, 20, 0, 20)
+    a2 = square(40, 40, 0, 20, 0, 19)  # IoU 0.95 with a
+    inner = square(40, 40, 2, 8, 2, 8)  # contained in a
+    other = square(40, 40, 25, 35, 25, 35)
+    masks = np.stack([a, a2, inner, other])
+    keep = masks_update(masks, np.array([0.9, 0.8, 0.85, 0.75]))
+    assert keep.tolist() == [0, 3]  # a2 overlaps a (lower score); inner is contained in a
+    # everything below the score threshold: the top 3 are kept
+    assert len(masks_update(masks, np.array([0.1, 0.2, 0.3, 0.4]))) == 3
+
+
+def test_multimask_levels_and_layout(tmp_path):
+    h = w = 40
+    s = [square(h, w, 5, 15, 5, 15), square(h, w, 22, 34, 22, 34)]  # >= 100 px each
+    m = [square(h, w, 5, 20, 5, 20), square(h, w, 20, 35, 20, 35)]
+    l = [square(h, w, 0, 40, 0, 40), square(h, w, 0, 40, 0, 40)]
+    masks = np.stack([np.stack([s[i], m[i], l[i]]) for i in range(2)])  # [P=2, 3, H, W]
+    logits = np.where(masks, 5.0, -5.0)
+    assert (stability_score(logits) == 1).all()
+    layers = levels_from_multimask(masks, np.full((2, 3), 0.9), logits)
+    assert [len(x) for x in layers] == [5, 2, 2, 1]  # the two whole-image masks are one after NMS
+    write_mask_file(tmp_path / "f_s.npy", layers, (h, w))
+    a = np.load(tmp_path / "f_s.npy")
+    assert a.shape == (4, h, w) and a[1].max() < a[2][a[2] >= 0].min() and a[3].max() == 8
