@@ -34,4 +34,4 @@ def test_multimask_levels_and_layout(tmp_path):
     assert [len(x) for x in layers] == [5, 2, 2, 1]  # the two whole-image masks are one after NMS
     write_mask_file(tmp_path / "f_s.npy", layers, (h, w))
     a = np.load(tmp_path / "f_s.npy")
-    assert a.shape == (4, h, w) and a[1].max() < a[2][a[2] >= 0].min() and a[3].max() == 8
+    assert a.shape == (4, h, w) and a[1].max() < a[2][a[2] >= 0].min() and a[3].max() == 9  # ids 0-4, 5-6, 7-8, 9
