@@ -19,20 +19,34 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", help="image folder (default: SCENE/images)")
     p.add_argument("--ply", help="Gaussians PLY when SCENE is a COLMAP or nerfstudio dataset folder")
     p.add_argument("--drop-invalid", action="store_true", help="drop Gaussians with NaN/Inf values instead of failing")
+    p.add_argument("--dataparser-transforms", help="nerfstudio dataparser_transforms.json (default: found next to the PLY)")
+    p.add_argument("--gsplat-normalize", action="store_true", default=None,
+                   help="the PLY is in gsplat's normalised world (automatic for ckpt_*.pt)")
+    p.add_argument("--downscale", type=int, default=1, help="use images_<d> and scale the intrinsics by 1/d")
 
 
 def _open_scene(args):
     from gaussdet.io.scene import load_scene
 
-    return load_scene(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
-                      drop_invalid=args.drop_invalid)
+    scene = load_scene(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
+                       drop_invalid=args.drop_invalid, dataparser_transforms=args.dataparser_transforms,
+                       gsplat_normalize=args.gsplat_normalize, downscale=args.downscale)
+    return scene
 
 
 # ---------------------------------------------------------------------------------------
 def cmd_info(args) -> int:
     from gaussdet.io.info import scene_info
 
-    info = scene_info(_open_scene(args))
+    from gaussdet.io.trainers import alignment_check
+
+    scene = _open_scene(args)
+    info = scene_info(scene)
+    if scene.cameras and not args.no_check:
+        chk = alignment_check(scene)
+        info["alignment"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in chk.items()}
+        for w in chk["warnings"]:
+            print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(info))
     else:
@@ -249,7 +263,8 @@ def _run_config(args):
     if args.mask_source == "sam":
         opts["sam"] = {"checkpoint": args.checkpoint, "model_type": args.model_type}
     return RunConfig(
-        scene=args.scene, labels=labels, queries=_split(args.queries) if args.queries else list(labels),
+        scene=args.scene, labels=labels, dataparser_transforms=args.dataparser_transforms,
+        gsplat_normalize=args.gsplat_normalize, downscale=args.downscale, queries=_split(args.queries) if args.queries else list(labels),
         referring=_split(args.referring), images=args.images, iteration=args.iteration, ply=args.ply,
         masks=args.masks, mask_source=args.mask_source, groups=args.groups, grouping=args.grouping,
         single_level=args.single_level, group_iterations=args.iterations, detector=args.detector,
@@ -322,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="what a scene folder or PLY holds")
     _scene_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-check", action="store_true", help="skip the camera/Gaussian alignment check")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("render", help="render one camera of a scene to PNG")

@@ -57,6 +57,9 @@ class RunConfig:
     images: str | None = None
     iteration: int | None = None
     ply: str | None = None
+    dataparser_transforms: str | None = None
+    gsplat_normalize: bool | None = None
+    downscale: int = 1
     masks: str | None = None
     mask_source: str | None = None
     groups: str | None = None
@@ -123,9 +126,16 @@ class Pipeline:
             probe.unlink()
         except OSError as e:
             raise GaussDetError(f"output folder is not writable ({e.strerror})", self.out) from None
-        self.scene = load_scene(cfg.scene, iteration=cfg.iteration, images=cfg.images, ply=cfg.ply)
+        self.scene = load_scene(cfg.scene, iteration=cfg.iteration, images=cfg.images, ply=cfg.ply,
+                                dataparser_transforms=cfg.dataparser_transforms,
+                                gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale)
         if not self.scene.cameras:
             raise GaussDetError("the scene has no cameras", cfg.scene)
+        if not (self.out / "run.json").is_file():  # once per OUT: warn about misaligned cameras
+            from gaussdet.io.trainers import alignment_check
+
+            for w in alignment_check(self.scene)["warnings"]:
+                self.log(f"warning: {w}")
         if not cfg.labels:
             raise GaussDetError("the label space is empty (give --labels \"a;b;c\")")
         if len(set(cfg.labels)) != len(cfg.labels):
@@ -184,8 +194,14 @@ class Pipeline:
 
         c = self.cfg
         if c.groups:
-            g = load_groups(c.groups, len(self.scene.gaussians))
-            return g
+            if Path(c.groups).is_dir():  # a LaGa or OpenGaussian model folder
+                from gaussdet.grouping import importers
+
+                d = Path(c.groups)
+                if list(d.rglob("multi_lvl_seg_scores.pth")):
+                    return importers.import_laga(d, len(self.scene.gaussians))
+                return importers.import_opengaussian(d, len(self.scene.gaussians))
+            return load_groups(c.groups, len(self.scene.gaussians))
         from gaussdet.grouping.cluster import GroupConfig
         from gaussdet.grouping.features import FeatureConfig
         from gaussdet.grouping.pipeline import build_groups

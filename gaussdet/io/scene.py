@@ -106,8 +106,18 @@ def load_scene(
     images: str | os.PathLike | None = None,
     ply: str | os.PathLike | None = None,
     drop_invalid: bool = False,
+    dataparser_transforms: str | os.PathLike | None = None,
+    gsplat_normalize: bool | None = None,
+    downscale: int = 1,
 ) -> Scene:
-    """Open a scene folder (or a bare PLY). See the module docstring for layouts."""
+    """Open a scene folder (or a bare PLY). See the module docstring for layouts.
+
+    nerfstudio: ``transforms.json`` + ``ply=`` the ``ns-export`` PLY; the cameras are
+    moved into the PLY's frame with ``dataparser_transforms`` (found next to the PLY or in
+    the folder when not given). gsplat: ``ply=`` a ``ckpt_*.pt`` checkpoint (or its PLY
+    export with ``gsplat_normalize=True``) and the dataset's COLMAP model; the cameras get
+    gsplat's world normalisation. ``downscale`` picks ``images_<d>`` and scales K.
+    """
     path = Path(path)
     if not path.exists():
         raise GaussDetError("no such file or folder", path)
@@ -117,13 +127,27 @@ def load_scene(
     if path.is_file():
         raise GaussDetError("expected a scene folder or a .ply file", path)
 
+    from gaussdet.io import trainers
+
     if ply is not None:
         ply_path = Path(ply)
     elif (path / "point_cloud").is_dir():
         ply_path = find_ply(path, iteration)
+    elif list((path / "ckpts").glob("ckpt_*_rank*.pt")):
+        ply_path = sorted((path / "ckpts").glob("ckpt_*_rank*.pt"), key=lambda p: int(p.name.split("_")[1]))[-1]
     else:
         raise GaussDetError("no Gaussians: no point_cloud/iteration_*/point_cloud.ply here (give --ply)", path)
-    gaussians = read_ply(ply_path, drop_invalid=drop_invalid)
+    if ply_path.suffix == ".pt":
+        gaussians = trainers.read_gsplat_checkpoint(ply_path)
+        if gsplat_normalize is None:
+            gsplat_normalize = True
+        bad = gaussians.invalid_mask()
+        if bad.any():
+            if not drop_invalid:
+                raise GaussDetError(f"{int(bad.sum())} Gaussians have NaN or Inf values (use --drop-invalid)", ply_path)
+            gaussians = gaussians.subset(~bad)
+    else:
+        gaussians = read_ply(ply_path, drop_invalid=drop_invalid)
 
     cam_src = None
     for cand in ("cameras.json", "transforms.json", "transforms_train.json"):
@@ -136,12 +160,32 @@ def load_scene(
                 cam_src = sub
                 break
     cameras = sorted(load_cameras(cam_src), key=lambda c: c.name) if cam_src is not None else []
+    meta = {"camera_source": str(cam_src) if cam_src else None}
+    if cam_src is not None and cam_src.name.startswith("transforms"):
+        dp = Path(dataparser_transforms) if dataparser_transforms else next(
+            (p for p in (ply_path.parent / "dataparser_transforms.json", path / "dataparser_transforms.json") if p.is_file()),
+            None)
+        if dp is not None:
+            cameras = trainers.apply_similarity(cameras, trainers.read_dataparser_transforms(dp))
+            meta["frame"] = f"nerfstudio dataparser frame ({dp})"
+    if gsplat_normalize:
+        if cam_src is None or cam_src.name.endswith(".json"):
+            raise GaussDetError("gsplat normalisation needs the dataset's COLMAP model (sparse/0)", path)
+        import pycolmap
 
+        pts = np.array([p.xyz for p in pycolmap.Reconstruction(str(cam_src)).points3D.values()], np.float64)
+        A = trainers.gsplat_normalization(cameras, pts if len(pts) else None)
+        cameras = trainers.apply_similarity(cameras, A)
+        meta["frame"] = "gsplat normalised world (recovered from the COLMAP model)"
+        meta["normalization"] = A.tolist()
+    if downscale > 1:
+        cameras = trainers.scaled_images(cameras, downscale)
+
+    sub = f"images_{downscale}" if downscale > 1 else "images"
     if images is not None:
         images_dir = Path(images)
         if not images_dir.is_dir():
             raise GaussDetError("image folder not found", images_dir)
     else:
-        images_dir = path / "images" if (path / "images").is_dir() else None
-    return Scene(gaussians, cameras, root=path, ply_path=ply_path, images_dir=images_dir,
-                 meta={"camera_source": str(cam_src) if cam_src else None})
+        images_dir = path / sub if (path / sub).is_dir() else None
+    return Scene(gaussians, cameras, root=path, ply_path=ply_path, images_dir=images_dir, meta=meta)

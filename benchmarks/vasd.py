@@ -1,0 +1,153 @@
+"""VASD quality, cost and query latency.
+
+    python benchmarks/vasd.py --part quality [--preset cluttered --seeds 0,1,2]
+    python benchmarks/vasd.py --part timing      # VASD vs the naive per-group loop, 50 and 200 groups
+    python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
+
+quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
+GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
+timing: one isolated-groups render per view for all groups (ours) against rendering
+every group alone in every view (the loop the paper describes), same views, same run.
+latency: score + threshold + min-max + bilateral filter for one query over 1M Gaussians
+with 2,000 groups (70% background-dominated, the rest one dominant class each), median of 20 (the neighbour graph is built once, timed separately).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._common import emit, machine  # noqa: E402
+
+
+def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
+    from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
+    from gaussdet.pipeline import Pipeline, RunConfig
+    from gaussdet.synth.scene import make_scene
+    from gaussdet.synth.write import write_scene
+
+    per_seed = {}
+    for seed in seeds:
+        root = Path(keep) / f"{preset}_{seed}" if keep else Path(tempfile.mkdtemp())
+        sd = root / "scene"
+        t = time.perf_counter()
+        if not (sd / "gt" / "scene.json").is_file():
+            write_scene(make_scene(preset, seed), sd, progress=False)
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
+                        referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
+                        seed=seed)
+        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None)
+        pipe.run(write_outputs=False)
+        table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
+                             DEFAULT_VARIANTS)
+        per_seed[seed] = {"variants": table, "seconds": round(time.perf_counter() - t, 1),
+                          "objects": len(gt["objects"]), "views": len(pipe.scene.cameras),
+                          "gaussians": len(pipe.scene.gaussians), "timings": {k: round(v, 1) for k, v in pipe.timings.items()}}
+    names = list(next(iter(per_seed.values()))["variants"])
+    mean = {}
+    for n in names:
+        mean[n] = {k: round(float(np.mean([per_seed[s]["variants"][n][k] for s in seeds])), 4)
+                   for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")}
+    return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
+            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+
+
+def timing(n_views: int = 8) -> dict:
+    from gaussdet.grouping.cluster import kmeans_groups
+    from gaussdet.render.rasterize import isolated_group_weights, rasterize
+    from gaussdet.render.view import camera_tensors, scene_tensors
+    from gaussdet.synth.scene import make_scene
+    from gaussdet.vasd import compute_view_stats
+
+    s = make_scene("medium", 0)
+    st = scene_tensors(s.gaussians)
+    cams = s.cameras[:: max(1, len(s.cameras) // n_views)][:n_views]
+    out = {"scene": f"synthetic medium, {len(st)} Gaussians, {len(cams)} views at {cams[0].width}x{cams[0].height}"}
+    feats = np.random.default_rng(0).normal(size=(len(st), 32)).astype(np.float32)
+    for G in (50, 200):
+        gids = kmeans_groups(feats, s.gaussians.means, G, pos_weight=20.0, single_level=True).levels["0"]
+        t = time.perf_counter()
+        ours = compute_view_stats(st, cams, gids, "0", progress=False)
+        t_ours = time.perf_counter() - t
+        t = time.perf_counter()
+        naive_sig = np.zeros(len(st), np.float32)
+        vis = np.zeros((len(cams), G))
+        for v, cam in enumerate(cams):
+            vm, K = camera_tensors(cam)
+            for g in range(G):
+                sel = torch.as_tensor(np.nonzero(gids == g)[0])
+                r = rasterize(st.means[sel], st.quats[sel], st.scales[sel], st.opacities[sel], None, vm, K,
+                              cam.width, cam.height)
+                m2 = r.means2d.numpy()
+                inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
+                valid = (r.max_weight.numpy() > 0.2) & inside & (st.opacities[sel].numpy() > 0.1)
+                vis[v, g] = valid.mean()
+                if v == 0:
+                    naive_sig[sel.numpy()] = r.max_weight.numpy()
+        t_naive = time.perf_counter() - t
+        same = float(np.abs(vis - ours.visibility).max())
+        out[f"{G}_groups"] = {"ours_s": round(t_ours, 2), "naive_s": round(t_naive, 2),
+                              "speedup": round(t_naive / t_ours, 1), "max_visibility_difference": same}
+    out["target"] = "speedup >= 20 at 200 groups"
+    return out
+
+
+def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
+    from gaussdet.query import NeighborIndex, QueryConfig, score_query
+
+    rng = np.random.default_rng(0)
+    centers = rng.uniform(-5, 5, (groups, 3))
+    gid = rng.integers(0, groups, n)
+    means = centers[gid] + rng.normal(0, 0.15, (n, 3))
+    t = time.perf_counter()
+    index = NeighborIndex.build(means, 16)
+    t_index = time.perf_counter() - t
+    levels = {lv: gid.astype(np.int32) for lv in ("s", "m", "l")}
+    # Realistic VASDs: most groups are background, the others have one dominant class.
+    dist = rng.dirichlet(np.full(classes + 1, 0.3), groups) * 0.3
+    dominant = np.where(rng.random(groups) < 0.7, 0, rng.integers(1, classes + 1, groups))
+    dist[np.arange(groups), dominant] += 0.7
+    dists = {lv: dist for lv in levels}
+    times = []
+    sel = []
+    for i in range(20):
+        t = time.perf_counter()
+        r = score_query("q", levels, dists, 1 + (i % classes), index, QueryConfig())
+        times.append(time.perf_counter() - t)
+        sel.append(int(r.selected.sum()))
+    return {"gaussians": n, "groups": groups, "levels": 3, "neighbour_graph_build_s": round(t_index, 2),
+            "query_ms_median": round(1000 * float(np.median(times)), 1),
+            "query_ms_max": round(1000 * float(np.max(times)), 1), "mean_selected": int(np.mean(sel)),
+            "target_ms": 100}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--part", choices=["quality", "timing", "latency"], required=True)
+    ap.add_argument("--preset", default="cluttered")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--keep", help="keep the scenes and runs under this folder")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    res = {"benchmark": f"vasd-{args.part}", "machine": machine()}
+    if args.part == "quality":
+        res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep))
+    elif args.part == "timing":
+        res.update(timing())
+    else:
+        res.update(latency())
+    emit(res)
+
+
+if __name__ == "__main__":
+    main()
