@@ -321,6 +321,13 @@ def cmd_query(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    from gaussdet.viewer import GaussDetViewer
+
+    GaussDetViewer(args.out, host=args.host, port=args.port, max_splats=args.max_splats).serve_forever()
+    return 0
+
+
 def cmd_demo(args) -> int:
     from gaussdet.demo import run_demo
 
@@ -439,6 +446,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--segments", action="store_true", help="write segments/<query>.ply")
     p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
     p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("view", help="browser viewer: type a query, see the Gaussians it selects")
+    p.add_argument("out", help="a folder processed by 'gaussdet run'")
+    p.add_argument("--host", default="127.0.0.1", help="default: loopback only")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--max-splats", type=int, default=1_000_000, help="subsample above this many Gaussians")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("eval", help="score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol")
     esub = p.add_subparsers(dest="benchmark", required=True)

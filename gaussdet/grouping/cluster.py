@@ -82,10 +82,19 @@ def backprojected_feature(features: torch.Tensor, weights, level: str, single_le
     return torch.where(seen[:, None], torch.nn.functional.normalize(acc, dim=-1), own)
 
 
+def hdbscan_labels(X: np.ndarray, min_cluster_size: int, epsilon: float) -> np.ndarray:
+    try:
+        import hdbscan
+
+        return hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, cluster_selection_epsilon=epsilon).fit_predict(X)
+    except ImportError:
+        from sklearn.cluster import HDBSCAN
+
+        return HDBSCAN(min_cluster_size=min_cluster_size, cluster_selection_epsilon=epsilon, copy=True).fit_predict(X)
+
+
 def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str], single_level: bool,
                     cfg: GroupConfig = GroupConfig(), progress: bool = True) -> Groups:
-    from sklearn.cluster import HDBSCAN
-
     eps = dict(cfg.epsilon)
     out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.assignment, "min_cluster_size": cfg.min_cluster_size,
                            "epsilon": {lv: eps[lv] for lv in levels}, "single_level": single_level})
@@ -95,8 +104,7 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
         if len(protos) < cfg.min_cluster_size:
             raise GaussDetError(f"level '{lv}': only {len(protos)} masks over all views; "
                                 f"HDBSCAN needs at least {cfg.min_cluster_size} (more views or masks needed)")
-        labels = HDBSCAN(min_cluster_size=cfg.min_cluster_size, cluster_selection_epsilon=eps[lv], copy=True).fit_predict(
-            protos.astype(np.float64))
+        labels = hdbscan_labels(protos.astype(np.float64), cfg.min_cluster_size, eps[lv])
         k = int(labels.max()) + 1
         if k == 0:
             raise GaussDetError(f"level '{lv}': HDBSCAN found no clusters among {len(protos)} masks")
