@@ -7,7 +7,9 @@
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
 GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
 timing: one isolated-groups render per view for all groups (ours) against rendering
-every group alone in every view (the loop the paper describes), same views, same run.
+every group alone in every view (the loop the paper describes), same views, same run,
+written two ways: each group's Gaussians as a subset, and (as usually written) the full
+scene with the other groups' opacities zeroed. All three give the same visibilities.
 latency: score + threshold + min-max + bilateral filter for one query over 1M Gaussians
 with 2,000 groups (70% background-dominated, the rest one dominant class each), median of 20 (the neighbour graph is built once, timed separately).
 """
@@ -96,8 +98,25 @@ def timing(n_views: int = 8) -> dict:
                     naive_sig[sel.numpy()] = r.max_weight.numpy()
         t_naive = time.perf_counter() - t
         same = float(np.abs(vis - ours.visibility).max())
-        out[f"{G}_groups"] = {"ours_s": round(t_ours, 2), "naive_s": round(t_naive, 2),
-                              "speedup": round(t_naive / t_ours, 1), "max_visibility_difference": same}
+        # The loop as usually written: the full scene each time, other groups' opacity zeroed.
+        t = time.perf_counter()
+        vis_m = np.zeros((len(cams), G))
+        for v, cam in enumerate(cams):
+            vm, K = camera_tensors(cam)
+            for g in range(G):
+                mine = torch.as_tensor(gids == g)
+                op = torch.where(mine, st.opacities, torch.zeros_like(st.opacities))
+                r = rasterize(st.means, st.quats, st.scales, op, None, vm, K, cam.width, cam.height)
+                m2 = r.means2d.numpy()
+                inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
+                valid = (r.max_weight.numpy() > 0.2) & inside & (op.numpy() > 0.1)
+                vis_m[v, g] = valid[mine.numpy()].mean()
+        t_masked = time.perf_counter() - t
+        out[f"{G}_groups"] = {"ours_s": round(t_ours, 2), "naive_subset_s": round(t_naive, 2),
+                              "naive_masked_s": round(t_masked, 2),
+                              "speedup_vs_subset_loop": round(t_naive / t_ours, 1),
+                              "speedup_vs_masked_loop": round(t_masked / t_ours, 1),
+                              "max_visibility_difference": max(same, float(np.abs(vis_m - ours.visibility).max()))}
     out["target"] = "speedup >= 20 at 200 groups"
     return out
 
