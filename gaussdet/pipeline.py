@@ -111,7 +111,8 @@ class Stage:
 
 
 class Pipeline:
-    def __init__(self, cfg: RunConfig, out: str | Path, progress: bool = True, log=print):
+    def __init__(self, cfg: RunConfig, out: str | Path, progress: bool = True, log=print, record: bool = True):
+        """``record``: write ``OUT/run.json`` (False for ablation variants that share OUT)."""
         from gaussdet.io.scene import load_scene
 
         self.cfg = cfg
@@ -131,7 +132,7 @@ class Pipeline:
                                 gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale)
         if not self.scene.cameras:
             raise GaussDetError("the scene has no cameras", cfg.scene)
-        if not (self.out / "run.json").is_file():  # once per OUT: warn about misaligned cameras
+        if record and not (self.out / "run.json").is_file():  # once per OUT: warn about misaligned cameras
             from gaussdet.io.trainers import alignment_check
 
             for w in alignment_check(self.scene)["warnings"]:
@@ -143,7 +144,8 @@ class Pipeline:
         self._st = None
         self.scene_key = {"scene": str(Path(cfg.scene).resolve()), "ply": str(self.scene.ply_path),
                           "n": len(self.scene.gaussians), "cameras": [c.name for c in self.scene.cameras]}
-        write_json(self.out / "run.json", asdict(cfg))
+        if record:
+            write_json(self.out / "run.json", asdict(cfg))
 
     @property
     def st(self):

@@ -5,7 +5,8 @@ Variants (paper, section 6 and supplementary D, plus two beyond the paper):
 instead of the ensemble), ``bbox`` (the "GaussDet + bbox" baseline), ``kmeans``
 (OpenGaussian-style k-means groups), ``occlusion-aware`` (significance from the full
 scene render), ``sum-norm`` (group scores from sum-normalised distributions instead of
-max-relative ones).
+max-relative ones); and the bilateral filter: ``no-filter``, ``sigma-<f>`` (spatial sigma
+f times the scene's median 16-NN distance).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from gaussdet.eval.lerf_ovs import evaluate_lerf_ovs
 from gaussdet.eval.ref_lerf import evaluate_ref_lerf
 
 DEFAULT_VARIANTS = ("gaussdet", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "sum-norm")
+FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 
 
 def run_variants(pipe, views: list[str], out_root: str | Path, lerf_labels: str | Path | None,
@@ -49,6 +51,10 @@ def run_variants(pipe, views: list[str], out_root: str | Path, lerf_labels: str 
             assign = "bbox"
         elif name == "sum-norm":
             qcfg = replace(qcfg, score_norm="sum")
+        elif name == "no-filter":
+            qcfg = replace(qcfg, bilateral=False)
+        elif name.startswith("sigma-"):
+            qcfg = replace(qcfg, sigma_spatial_scale=float(name[6:]))
         elif name == "occlusion-aware":
             vcfg = replace(base_v, occlusion_aware=True)
             tag = "_occl"
@@ -56,7 +62,7 @@ def run_variants(pipe, views: list[str], out_root: str | Path, lerf_labels: str 
             kc = copy.deepcopy(c)
             kc.grouping = "kmeans"
             kc.kmeans_k = kmeans_k or max(8, 2 * max(groups.num_groups(lv) for lv in groups.levels))
-            p = Pipeline(kc, pipe.out, progress=pipe.progress, log=pipe.log)
+            p = Pipeline(kc, pipe.out, progress=pipe.progress, log=pipe.log, record=False)
             p._st = pipe._st
             g = p.groups()
             tag = "_kmeans"

@@ -60,7 +60,7 @@ class QueryEngine:
         from gaussdet.pipeline import Pipeline
 
         if self._pipe is None:
-            self._pipe = Pipeline(self.cfg, self.out, progress=True, log=self.log)
+            self._pipe = Pipeline(self.cfg, self.out, progress=True, log=self.log, record=False)
         return self._pipe
 
     def answer(self, text: str) -> QueryResult:
