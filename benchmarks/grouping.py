@@ -15,7 +15,6 @@ import argparse
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,13 +46,13 @@ def quality(groups_levels, gt, seen) -> dict:
 
 
 def run(preset: str, iterations: int, noise_levels, seed: int = 0) -> dict:
-    from gaussdet.grouping.cluster import GroupConfig, backprojected_feature, group_gaussians
+    from gaussdet.grouping.cluster import GroupConfig, group_gaussians
     from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights
     from gaussdet.io.scene import load_scene
     from gaussdet.masks import load_masks
     from gaussdet.render.view import scene_tensors
     from gaussdet.synth.scene import make_scene
-    from gaussdet.synth.sources import MaskNoise, simulated_masks
+    from gaussdet.synth.sources import simulated_masks
     from gaussdet.synth.write import write_scene
 
     res = {}

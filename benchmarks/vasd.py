@@ -66,7 +66,7 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
 
 def timing(n_views: int = 8) -> dict:
     from gaussdet.grouping.cluster import kmeans_groups
-    from gaussdet.render.rasterize import isolated_group_weights, rasterize
+    from gaussdet.render.rasterize import rasterize
     from gaussdet.render.view import camera_tensors, scene_tensors
     from gaussdet.synth.scene import make_scene
     from gaussdet.vasd import compute_view_stats

@@ -119,6 +119,7 @@ def cmd_eval(args) -> int:
     if args.json:
         print(json.dumps(res))
         return 0
+    print("  ".join(h for h, x in zip(head, rows[0] if rows else head) if h and x != ""))
     for r in rows:
         print("  ".join(f"{x:.4f}" if isinstance(x, float) else str(x) for x in r if x != ""))
     for prob in res.get("problems", [])[:20]:

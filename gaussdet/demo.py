@@ -86,7 +86,7 @@ def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path
     names = {"gaussdet": "GaussDet (defaults)", "no-sbr": "no SBR", "topk-20": "single K = 20", "topk-0": "single K = all views",
              "bbox": "GaussDet + bbox", "kmeans": "k-means groups", "occlusion-aware": "occlusion-aware significance",
              "sum-norm": "sum-normalised group scores"}
-    md = [f"# GaussDet demo report", "",
+    md = ["# GaussDet demo report", "",
           f"Synthetic scene `{preset}` (seed {seed}): {len(pipe.scene.gaussians):,} Gaussians, "
           f"{len(gt['objects'])} objects of {len(gt['object_categories'])} categories, {len(pipe.scene.cameras)} views, "
           f"{len(gt['eval_frames'])} evaluation frames, {len(pipe.cfg.referring)} referring expressions.", "",
@@ -96,7 +96,7 @@ def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path
           "## Segmentation quality", "", "| variant | LeRF-OVS mIoU | Ref-LeRF mIoU | Ref-LeRF (ReferSplat-compatible) |",
           "|---|---|---|---|"]
     md += [f"| {names.get(k, k)} | {a:.3f} | {b:.3f} | {c:.3f} |" for k, a, b, c in rows]
-    md += ["", "## Queries on one view", "", f"![queries](figures/queries.png)", ""]
+    md += ["", "## Queries on one view", "", "![queries](figures/queries.png)", ""]
     if ref_tiles:
         md += ["## Referring expressions (zero-shot)", "", "![referring](figures/referring.png)", ""]
     md += ["## VASD of some instance groups (level m)", "", "![vasd](figures/vasd.png)", "",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from gaussdet.detect.base import Detector, register
 from gaussdet.errors import GaussDetError

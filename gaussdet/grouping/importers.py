@@ -29,7 +29,6 @@ def _find(folder: Path, name: str) -> Path:
 def import_laga(folder: str | Path, num_gaussians: int | None = None) -> Groups:
     import torch
 
-    from gaussdet.io.gaussians import read_ply
 
     folder = Path(folder)
     scores_p = _find(folder, "multi_lvl_seg_scores.pth")

@@ -149,7 +149,6 @@ def alignment_check(scene, n_views: int = 4, min_views: int = 3) -> dict:
     * ``coverage``: mean rendered alpha over a few views at low resolution;
     * ``image_agreement``: correlation of rendered and real grey levels (when images exist).
     """
-    import torch
 
     from gaussdet.render.view import render_view, scene_tensors
 

@@ -134,7 +134,7 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
         n = SETTINGS["points_per_side"]
         g = (np.arange(n) + 0.5) / n
         pts = np.stack(np.meshgrid(g * w, g * h), -1).reshape(-1, 2)
-        all_m, all_iou, all_lg = [], [], []
+        all_iou, all_lg = [], []
         with torch.no_grad():
             for i in range(0, len(pts), 64):
                 p = pred.transform.apply_coords(pts[i : i + 64], (h, w))

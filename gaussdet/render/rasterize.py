@@ -69,6 +69,7 @@ def rasterize(
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
     tile_size: int = 8,
+    backend: str = "auto",
 ) -> RenderOutput:
     """Render one view with gsplat's classic compositing.
 
@@ -84,8 +85,20 @@ def rasterize(
         width, height: image size.
         background: [D] added as T_final * background.
         alpha_max: alpha clamp (0.99 as INRIA and gsplat >= 1.6; 0.999 for gsplat <= 1.5.3).
+        backend: "torch", "gsplat" (CUDA tensors, gsplat 1.5.3: alpha clamp 0.999) or
+            "auto" (gsplat for CUDA tensors when it is installed, else torch).
     """
     _check(means, quats, scales, opacities, colors)
+    if backend == "gsplat" or (backend == "auto" and means.is_cuda):
+        from gaussdet.render import gsplat_backend
+
+        if backend == "gsplat" or gsplat_backend.available():
+            if render_depth:
+                raise ValueError("render_depth is implemented by the torch backend only (backend='torch')")
+            c, a, m2, r, d, wmax, wsum = gsplat_backend.rasterize_gsplat(
+                means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane,
+                far_plane, eps2d)
+            return RenderOutput(c, a, None, m2, r, d, wmax, wsum)
     with torch.no_grad():
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         rows = build_rows(proj, width, height, tile_size)

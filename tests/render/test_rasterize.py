@@ -131,3 +131,11 @@ def test_isolated_groups_many_small_groups_and_edge_tiles(grouping):
     out = rasterize(*t, W, H, tile_size=8)
     np.testing.assert_allclose(out.colors.numpy(), plain[0], atol=1e-5)
     np.testing.assert_allclose(out.sum_weight.numpy(), plain[3], atol=1e-5)
+
+
+def test_gsplat_backend_is_never_imported_on_cpu():
+    import sys
+
+    means, quats, scales, opac, colors, vm, K, W, H = random_scene(10, n=20)
+    rasterize(*to_t(means, quats, scales, opac, colors, vm, K), W, H)  # backend="auto" on CPU tensors
+    assert "gsplat" not in sys.modules

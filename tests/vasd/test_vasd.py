@@ -5,7 +5,7 @@ import torch
 from gaussdet.io.cameras import Camera, intrinsics, look_at
 from gaussdet.io.detections import Detections, ImageDetections
 from gaussdet.io.gaussians import GaussianModel
-from gaussdet.render import isolated_group_weights, rasterize, scene_tensors
+from gaussdet.render import isolated_group_weights, scene_tensors
 from gaussdet.render.view import camera_tensors
 from gaussdet.vasd import VASDConfig, compute_view_stats, vasd_from_stats
 from gaussdet.vasd.vasd import aggregate
