@@ -31,13 +31,18 @@ def port_free(host: str, port: int) -> bool:
             return False
 
 
+def quat_rotmats(quats: np.ndarray) -> np.ndarray:
+    """[N, 4] wxyz -> [N, 3, 3] rotation matrices (numpy twin of render._project.quat_to_rotmat)."""
+    import torch
+
+    from gaussdet.render._project import quat_to_rotmat
+
+    return quat_to_rotmat(torch.as_tensor(np.asarray(quats, np.float64))).numpy()
+
+
 def covariances(scales: np.ndarray, quats: np.ndarray) -> np.ndarray:
     """[N, 3] linear scales, [N, 4] wxyz -> [N, 3, 3] covariances."""
-    q = quats / np.linalg.norm(quats, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1).reshape(-1, 3, 3)
+    R = quat_rotmats(quats)
     M = R * scales[:, None, :]
     return M @ M.transpose(0, 2, 1)
 
@@ -244,11 +249,7 @@ class GaussDetViewer:
         w = 960
         h = max(1, int(round(w / max(cam.aspect, 1e-6))))
         f = 0.5 * h / np.tan(0.5 * cam.fov)
-        q = np.asarray(cam.wxyz, np.float64)
-        wq, x, y, z = q / np.linalg.norm(q)
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - wq * z), 2 * (x * z + wq * y)],
-                      [2 * (x * y + wq * z), 1 - 2 * (x * x + z * z), 2 * (y * z - wq * x)],
-                      [2 * (x * z - wq * y), 2 * (y * z + wq * x), 1 - 2 * (x * x + y * y)]])
+        R = quat_rotmats(np.asarray(cam.wxyz, np.float64)[None])[0]
         c2w = np.eye(4)
         c2w[:3, :3], c2w[:3, 3] = R, np.asarray(cam.position)
         view = Camera("viewer", np.linalg.inv(c2w), intrinsics(f, f, w / 2, h / 2), w, h)
