@@ -34,7 +34,10 @@ def main() -> None:
     rgb = rng.uniform(0, 1, (n, 3)).astype(np.float32)
     op = rng.uniform(0.2, 1, (n, 1)).astype(np.float32)
     port = next(p for p in range(8300, 8400) if port_free("127.0.0.1", p))
-    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    import contextlib
+
+    with contextlib.redirect_stdout(sys.stderr):  # viser prints a banner; stdout is the JSON
+        server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     t = time.perf_counter()
     cov = covariances(scales, quats)
     h = server.scene.add_gaussian_splats("/scene", centers=means, covariances=cov, rgbs=rgb, opacities=op)
@@ -47,7 +50,8 @@ def main() -> None:
         c[sel] = 0.35 * rgb[sel] + 0.65 * HIGHLIGHT
         h.rgbs = c
         times.append(time.perf_counter() - t)
-    server.stop()
+    with contextlib.redirect_stdout(sys.stderr):
+        server.stop()
     emit({"benchmark": "viewer", "machine": machine(), "gaussians": n,
           "splats_build_and_send_s": round(t_load, 2), "highlight_update_s_median": round(float(np.median(times)), 3),
           "note": "server side only; add the query itself (benchmarks/vasd.py --part latency)",
