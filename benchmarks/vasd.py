@@ -3,6 +3,7 @@
     python benchmarks/vasd.py --part quality [--preset cluttered --seeds 0,1,2]
     python benchmarks/vasd.py --part timing      # VASD vs the naive per-group loop, 50 and 200 groups
     python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
+    python benchmarks/vasd.py --part collect --keep DIR   # score the kept masks of a quality run
 
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
 GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
@@ -61,6 +62,32 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
         mean[n] = {k: round(float(np.mean([per_seed[s]["variants"][n][k] for s in seeds])), 4)
                    for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")}
     return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
+            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+
+
+def collect(keep: str) -> dict:
+    """Score the ablation masks a (possibly interrupted) quality run kept under ``keep``:
+    every seed whose variants all finished."""
+    from gaussdet.eval import evaluate_lerf_ovs, evaluate_ref_lerf
+    from gaussdet.eval.ablations import DEFAULT_VARIANTS
+
+    per_seed = {}
+    for root in sorted(Path(keep).iterdir()):
+        sd, ab = root / "scene", root / "ablations"
+        if not all((ab / v / "masks").is_dir() for v in DEFAULT_VARIANTS) or not (ab / DEFAULT_VARIANTS[-1]).is_dir():
+            continue
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        table = {}
+        for v in DEFAULT_VARIANTS:
+            r = evaluate_ref_lerf(ab / v / "masks", sd / "gt" / "ref_lerf", frames=gt["eval_frames"])
+            table[v] = {"lerf_ovs_miou": evaluate_lerf_ovs(ab / v / "masks", sd / "gt" / "lerf_ovs")["miou"],
+                        "ref_lerf_miou": r["miou"], "ref_lerf_miou_refersplat": r["miou_refersplat"]}
+        per_seed[root.name] = {"variants": table, "objects": len(gt["objects"]), "eval_frames": len(gt["eval_frames"])}
+    if not per_seed:
+        return {"per_seed": {}}
+    mean = {v: {k: round(float(np.mean([p["variants"][v][k] for p in per_seed.values()])), 4)
+                for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")} for v in DEFAULT_VARIANTS}
+    return {"seeds_scored": list(per_seed), "mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks at default noise (synthetic benchmark)"}
 
 
@@ -152,7 +179,7 @@ def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["quality", "timing", "latency"], required=True)
+    ap.add_argument("--part", choices=["quality", "collect", "timing", "latency"], required=True)
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
@@ -161,6 +188,10 @@ def main() -> None:
     res = {"benchmark": f"vasd-{args.part}", "machine": machine()}
     if args.part == "quality":
         res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep))
+    elif args.part == "collect":
+        if not args.keep:
+            raise SystemExit("--part collect needs --keep DIR (the quality run's folder)")
+        res.update(collect(args.keep))
     elif args.part == "timing":
         res.update(timing())
     else:

@@ -78,11 +78,12 @@ def vasd_from_stats(stats: ViewStats, det: Detections, cfg: VASDConfig = VASDCon
     return VASD(stats.level, list(det.prompts), tuple(cfg.ks), per_k, per_k.mean(0), votes)
 
 
-def bbox_baseline(stats: ViewStats, det: Detections, iou_threshold: float = 0.3) -> VASD:
+def bbox_baseline(stats: ViewStats, det: Detections) -> VASD:
     """"GaussDet + bbox" (paper, supplementary D): in every view where a group is visible,
-    the box of its rendered footprint is matched to the detection of highest IoU; the
-    group's label there is that detection's (background if no IoU reaches
-    ``iou_threshold``); a majority vote over views gives the distribution."""
+    the box of its rendered footprint is matched to the detection of highest IoU, whose
+    label is the group's vote there (no vote where no detection overlaps); the
+    distribution is the vote histogram over views (majority vote). There is no background
+    class: that is the baseline's weakness the paper measures."""
     from gaussdet.synth.check import box_iou
 
     C = len(det.prompts)
@@ -91,15 +92,12 @@ def bbox_baseline(stats: ViewStats, det: Detections, iou_threshold: float = 0.3)
     for v, name in enumerate(stats.view_names):
         d = det.images.get(name)
         seen = np.nonzero(stats.visibility[v] > 0)[0]
-        if d is None or len(seen) == 0:
-            continue
-        if len(d) == 0:
-            votes[v, seen, 0] = 1.0
+        if d is None or len(d) == 0 or len(seen) == 0:
             continue
         iou = box_iou(stats.boxes[v, seen].astype(np.float64), d.boxes.astype(np.float64))
         best = iou.argmax(1)
-        ok = iou[np.arange(len(seen)), best] >= iou_threshold
-        votes[v, seen, np.where(ok, d.labels[best] + 1, 0)] = 1.0
+        ok = iou[np.arange(len(seen)), best] > 0
+        votes[v, seen[ok], d.labels[best[ok]] + 1] = 1.0
     tot = votes.sum(0)
     s = tot.sum(1, keepdims=True)
     dist = np.divide(tot, s, out=np.zeros_like(tot), where=s > 0)
