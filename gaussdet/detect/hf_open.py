@@ -12,7 +12,7 @@ from gaussdet.errors import GaussDetError
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
     """Greedy NMS; returns kept indices sorted by descending score."""
-    from gaussdet.synth.check import box_iou
+    from gaussdet.boxes import box_iou
 
     order = np.argsort(-scores, kind="stable")
     keep = []

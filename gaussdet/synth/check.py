@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaussdet.boxes import box_iou
 from gaussdet.eval.common import query_filename
 from gaussdet.synth.sources import _bbox, instance_mask, load_gt
 from gaussdet.utils.atomic import save_png
@@ -21,17 +22,6 @@ def write_gt_predictions(scene_dir: str | Path, out: str | Path) -> Path:
             ids = [o["instance"] for o in gt["objects"] if o["category"] == cat]
             save_png(out / f / f"{query_filename(cat)}.png", (np.isin(m, ids) * 255).astype(np.uint8))
     return out
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[A, 4] x [B, 4] xyxy -> [A, B] IoU."""
-    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area = lambda z: (z[:, 2] - z[:, 0]) * (z[:, 3] - z[:, 1])  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
 
 
 def detection_precision_recall(scene_dir, det, min_pixels: int = 40, iou_thr: float = 0.5) -> dict:

@@ -84,7 +84,7 @@ def bbox_baseline(stats: ViewStats, det: Detections) -> VASD:
     label is the group's vote there (no vote where no detection overlaps); the
     distribution is the vote histogram over views (majority vote). There is no background
     class: that is the baseline's weakness the paper measures."""
-    from gaussdet.synth.check import box_iou
+    from gaussdet.boxes import box_iou
 
     C = len(det.prompts)
     V, G = stats.visibility.shape

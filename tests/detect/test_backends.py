@@ -78,7 +78,7 @@ def test_owlv2_tiny_model_from_local_path(tmp_path):
     assert (d.boxes[:, [0, 2]] <= 70).all() and (d.boxes[:, [1, 3]] <= 50).all() and (d.boxes >= 0).all()
     assert set(d.labels.tolist()) <= {0, 1} and np.isfinite(d.scores).all()
     # class-wise NMS: no two kept boxes of a class overlap more than the IoU threshold
-    from gaussdet.synth.check import box_iou
+    from gaussdet.boxes import box_iou
 
     for c in (0, 1):
         b = d.boxes[d.labels == c].astype(np.float64)
