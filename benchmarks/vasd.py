@@ -32,7 +32,7 @@ from benchmarks._common import emit, machine  # noqa: E402
 
 
 def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
-    from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
+    from gaussdet.eval.ablations import BENCHMARK_VARIANTS, run_variants
     from gaussdet.pipeline import Pipeline, RunConfig
     from gaussdet.synth.scene import make_scene
     from gaussdet.synth.write import write_scene
@@ -41,6 +41,10 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
     for seed in seeds:
         root = Path(keep) / f"{preset}_{seed}" if keep else Path(tempfile.mkdtemp())
         sd = root / "scene"
+        done = root / "result.json"
+        if keep and done.is_file():  # a finished seed of an interrupted run is not redone
+            per_seed[seed] = json.loads(done.read_text())
+            continue
         t = time.perf_counter()
         if not (sd / "gt" / "scene.json").is_file():
             write_scene(make_scene(preset, seed), sd, progress=False)
@@ -52,10 +56,14 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
         pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None)
         pipe.run(write_outputs=False)
         table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
-                             DEFAULT_VARIANTS)
+                             BENCHMARK_VARIANTS)
         per_seed[seed] = {"variants": table, "seconds": round(time.perf_counter() - t, 1),
                           "objects": len(gt["objects"]), "views": len(pipe.scene.cameras),
                           "gaussians": len(pipe.scene.gaussians), "timings": {k: round(v, 1) for k, v in pipe.timings.items()}}
+        if keep:
+            tmp = done.with_suffix(".tmp")
+            tmp.write_text(json.dumps(per_seed[seed], indent=1))
+            tmp.replace(done)
     names = list(next(iter(per_seed.values()))["variants"])
     mean = {}
     for n in names:
@@ -69,16 +77,16 @@ def collect(keep: str) -> dict:
     """Score the ablation masks a (possibly interrupted) quality run kept under ``keep``:
     every seed whose variants all finished."""
     from gaussdet.eval import evaluate_lerf_ovs, evaluate_ref_lerf
-    from gaussdet.eval.ablations import DEFAULT_VARIANTS
+    from gaussdet.eval.ablations import BENCHMARK_VARIANTS
 
     per_seed = {}
     for root in sorted(Path(keep).iterdir()):
         sd, ab = root / "scene", root / "ablations"
-        if not all((ab / v / "masks").is_dir() for v in DEFAULT_VARIANTS) or not (ab / DEFAULT_VARIANTS[-1]).is_dir():
+        if not all((ab / v / "masks").is_dir() for v in BENCHMARK_VARIANTS) or not (ab / BENCHMARK_VARIANTS[-1]).is_dir():
             continue
         gt = json.loads((sd / "gt" / "scene.json").read_text())
         table = {}
-        for v in DEFAULT_VARIANTS:
+        for v in BENCHMARK_VARIANTS:
             r = evaluate_ref_lerf(ab / v / "masks", sd / "gt" / "ref_lerf", frames=gt["eval_frames"])
             table[v] = {"lerf_ovs_miou": evaluate_lerf_ovs(ab / v / "masks", sd / "gt" / "lerf_ovs")["miou"],
                         "ref_lerf_miou": r["miou"], "ref_lerf_miou_refersplat": r["miou_refersplat"]}
@@ -86,7 +94,7 @@ def collect(keep: str) -> dict:
     if not per_seed:
         return {"per_seed": {}}
     mean = {v: {k: round(float(np.mean([p["variants"][v][k] for p in per_seed.values()])), 4)
-                for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")} for v in DEFAULT_VARIANTS}
+                for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")} for v in BENCHMARK_VARIANTS}
     return {"seeds_scored": list(per_seed), "mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks at default noise (synthetic benchmark)"}
 
