@@ -49,6 +49,19 @@ def _clean_boxes(boxes, labels, scores, w, h, log: dict) -> ImageDetections:
     return ImageDetections(b[keep].astype(np.float32), lab[ok][keep], sc[ok][keep].astype(np.float32), w, h)
 
 
+def load_pretrained(title: str, model: str, load):
+    """Run ``load()`` (the transformers ``from_pretrained`` calls of one backend) and turn
+    a missing package or an unreadable model into one line that names the model."""
+    try:
+        import transformers  # noqa: F401
+    except ImportError:
+        raise GaussDetError(f"the {title} detector needs transformers: pip install 'gaussdet[detectors]'") from None
+    try:
+        return load()
+    except (OSError, ValueError) as e:
+        raise GaussDetError(f"cannot load {title} from '{model}' ({type(e).__name__}: {e})") from None
+
+
 _REGISTRY = {}
 
 

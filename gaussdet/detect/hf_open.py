@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 
-from gaussdet.detect.base import Detector, _clean_boxes
+from gaussdet.detect.base import Detector, _clean_boxes, load_pretrained
 from gaussdet.errors import GaussDetError
 
 
@@ -34,13 +34,6 @@ def classwise_nms(boxes, labels, scores, iou):
     return np.sort(np.asarray(keep, np.int64))
 
 
-def _need_transformers(name):
-    try:
-        import transformers  # noqa: F401
-    except ImportError:
-        raise GaussDetError(f"the {name} detector needs transformers: pip install 'gaussdet[detectors]'") from None
-
-
 class Owlv2Detector(Detector):
     """OWLv2 (``google/owlv2-base-patch16-ensemble`` by default). Text is truncated to the
     model's 16-token limit (with a warning); boxes come back in the padded square, so the
@@ -52,14 +45,12 @@ class Owlv2Detector(Detector):
         super().__init__("owlv2", {"model": str(model), "threshold": threshold, "nms_iou": nms_iou})
         self.threshold, self.nms_iou = float(threshold), float(nms_iou)
         if model_obj is None:
-            _need_transformers("owlv2")
-            from transformers import Owlv2ForObjectDetection, Owlv2Processor
+            def load():
+                from transformers import Owlv2ForObjectDetection, Owlv2Processor
 
-            try:
-                processor = Owlv2Processor.from_pretrained(model)
-                model_obj = Owlv2ForObjectDetection.from_pretrained(model)
-            except (OSError, ValueError) as e:
-                raise GaussDetError(f"cannot load OWLv2 from '{model}' ({type(e).__name__}: {e})") from None
+                return Owlv2ForObjectDetection.from_pretrained(model), Owlv2Processor.from_pretrained(model)
+
+            model_obj, processor = load_pretrained("OWLv2", model, load)
         self.model, self.processor = model_obj.eval(), processor
         if device:
             self.model.to(device)
@@ -111,14 +102,12 @@ class GroundingDinoDetector(Detector):
                                             "text_threshold": text_threshold, "nms_iou": nms_iou})
         self.threshold, self.text_threshold, self.nms_iou = float(threshold), float(text_threshold), float(nms_iou)
         if model_obj is None:
-            _need_transformers("grounding-dino")
-            from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
+            def load():
+                from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
 
-            try:
-                processor = AutoProcessor.from_pretrained(model)
-                model_obj = AutoModelForZeroShotObjectDetection.from_pretrained(model)
-            except (OSError, ValueError) as e:
-                raise GaussDetError(f"cannot load Grounding DINO from '{model}' ({type(e).__name__}: {e})") from None
+                return AutoModelForZeroShotObjectDetection.from_pretrained(model), AutoProcessor.from_pretrained(model)
+
+            model_obj, processor = load_pretrained("Grounding DINO", model, load)
         self.model, self.processor = model_obj.eval(), processor
         if device:
             self.model.to(device)

@@ -14,7 +14,7 @@ import zlib
 
 import numpy as np
 
-from gaussdet.detect.base import Detector, _clean_boxes
+from gaussdet.detect.base import Detector, _clean_boxes, load_pretrained
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import ImageDetections
 
@@ -99,6 +99,22 @@ def shuffled(prompts: list[str], image_name: str, seed: int) -> list[int]:
     return rng.permutation(len(prompts)).tolist()
 
 
+def detections_from_replies(replies, orig_hw: tuple[int, int]):
+    """(prompt index, reply text, model input [h, w]) per prompt of one image -> its
+    detections in original pixels and the number of boxes dropped as unreadable or bad."""
+    h, w = orig_hw
+    boxes, labels, bad = [], [], 0
+    for i, reply, input_hw in replies:
+        bx, nb = parse_qwen_reply(reply)
+        bad += nb
+        for b in map_boxes(bx, input_hw, (h, w)):
+            boxes.append(b)
+            labels.append(i)
+    log = {"dropped_boxes": bad}
+    d = _clean_boxes(boxes, labels, None, w, h, log)
+    return d, log["dropped_boxes"]
+
+
 class QwenDetector(Detector):
     """Qwen2.5-VL-Instruct through transformers; one prompt per class, all boxes kept."""
 
@@ -109,18 +125,16 @@ class QwenDetector(Detector):
                                   "min_pixels": min_pixels, "max_pixels": max_pixels})
         self.max_new_tokens, self.seed = max_new_tokens, seed
         if model_obj is None:
-            try:
+            def load():
                 import torch
                 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
-            except ImportError:
-                raise GaussDetError("the qwen detector needs transformers: pip install 'gaussdet[detectors]'") from None
-            kw = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v}
-            try:
-                processor = AutoProcessor.from_pretrained(model, **kw)
-                model_obj = Qwen2_5_VLForConditionalGeneration.from_pretrained(
-                    model, torch_dtype="auto", device_map=device or ("auto" if torch.cuda.is_available() else None))
-            except (OSError, ValueError) as e:
-                raise GaussDetError(f"cannot load Qwen2.5-VL from '{model}' ({type(e).__name__}: {e})") from None
+
+                kw = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v}
+                return (Qwen2_5_VLForConditionalGeneration.from_pretrained(
+                    model, torch_dtype="auto", device_map=device or ("auto" if torch.cuda.is_available() else None)),
+                    AutoProcessor.from_pretrained(model, **kw))
+
+            model_obj, processor = load_pretrained("Qwen2.5-VL", model, load)
         self.model, self.processor = model_obj.eval(), processor
         self.last_dropped = 0
 
@@ -140,19 +154,11 @@ class QwenDetector(Detector):
         return reply, (gh * 14, gw * 14)
 
     def detect(self, image, prompts, image_name=""):
-        h, w = image.shape[:2]
-        boxes, labels = [], []
-        bad = 0
+        replies = []
         for i in shuffled(prompts, image_name, self.seed):
             reply, input_hw = self.generate(image, prompts[i])
-            bx, nb = parse_qwen_reply(reply)
-            bad += nb
-            for b in map_boxes(bx, input_hw, (h, w)):
-                boxes.append(b)
-                labels.append(i)
-        log = {"dropped_boxes": bad}
-        d = _clean_boxes(boxes, labels, None, w, h, log)
-        self.last_dropped = log["dropped_boxes"]
+            replies.append((i, reply, input_hw))
+        d, self.last_dropped = detections_from_replies(replies, image.shape[:2])
         return d
 
 
@@ -235,16 +241,8 @@ class QwenOpenAIDetector(Detector):
         for k, (img, _) in enumerate(items):
             h, w = img.shape[:2]
             input_hw = smart_resize(h, w, 28, self.min_pixels, self.max_pixels)
-            boxes, labels, bad = [], [], 0
-            for (kk, i, _), rep in zip(jobs, replies):
-                if kk != k:
-                    continue
-                bx, nb = parse_qwen_reply(rep)
-                bad += nb
-                for b in map_boxes(bx, input_hw, (h, w)):
-                    boxes.append(b)
-                    labels.append(i)
-            log = {"dropped_boxes": bad}
-            out.append(_clean_boxes(boxes, labels, None, w, h, log))
-            self.last_dropped += log["dropped_boxes"]
+            d, dropped = detections_from_replies(
+                [(i, rep, input_hw) for (kk, i, _), rep in zip(jobs, replies) if kk == k], (h, w))
+            out.append(d)
+            self.last_dropped += dropped
         return out

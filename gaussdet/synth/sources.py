@@ -14,6 +14,7 @@ otherwise. Every file they write is marked ``simulated``.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import zlib
@@ -51,7 +52,18 @@ def load_gt(scene_dir: str | os.PathLike) -> dict:
     if not p.is_file():
         raise GaussDetError("the simulated sources need a synthetic scene made by 'gaussdet synth' (no gt/scene.json)",
                             scene_dir)
-    return json.loads(p.read_text())
+    return _read_json(p)
+
+
+def _read_json(path: Path):
+    """The parsed file, re-read only when it changed: the detectors ask once per image."""
+    st = path.stat()
+    return _read_json_at(str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _read_json_at(path: str, mtime_ns: int, size: int):
+    return json.loads(Path(path).read_text())
 
 
 def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
@@ -82,7 +94,7 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
     objs = gt["objects"]
-    cams = json.loads((scene_dir / "cameras.json").read_text())
+    cams = _read_json(scene_dir / "cameras.json")
     det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
     pidx = {p: i for i, p in enumerate(prompts)}
     for c in cams:
