@@ -97,13 +97,19 @@ def composite(
     per_pixel: bool,
     collect_pixels: bool = False,
     budget: int = 1 << 19,
+    t_stop: float = 0.0,
 ) -> Composite:
     """Run the compositing over all rows. ``features`` [N, D] or None.
 
     ``per_pixel`` keeps per-tile colour and transmittance (plain mode); it must be False
     for isolated-groups rows, where several rows share a tile. ``budget`` bounds the
     elements of one [rows, C, pixels] chunk (memory ~ 8 such arrays).
+    ``t_stop`` > 0 (isolated mode only) also stops a pixel once its transmittance is at
+    or below ``t_stop``: every later weight there is below ``t_stop`` (w = alpha T), so
+    max weights above ``t_stop`` stay exact while deep rows end early.
     """
+    if t_stop > 0 and (per_pixel or collect_pixels):
+        raise ValueError("t_stop is only for per-Gaussian weights (isolated mode)")
     dev, dt = proj.means2d.device, proj.means2d.dtype
     n = proj.means2d.shape[0]
     tw = (width + tile_size - 1) // tile_size
@@ -135,7 +141,7 @@ def composite(
     wsum = torch.zeros(n + 1, dtype=dt, device=dev)
     out = Composite(colors, T_img, wmax, wsum, [], [], [])
     ctx = _Ctx(rows, params, feats, pair_gid, M, width, height, tile_size, tw, px, py, basis,
-               _below(ALPHA_MIN, dt), alpha_max, out, collect_pixels, budget)
+               _below(ALPHA_MIN, dt), alpha_max, out, collect_pixels, budget, float(t_stop))
 
     nrows = rows.start.shape[0]
     if nrows and not per_pixel:
@@ -186,6 +192,7 @@ class _Ctx:
     out: Composite
     collect_pixels: bool
     budget: int
+    t_stop: float = 0.0
 
 
 def _composite_batch(ctx: _Ctx, sel: Tensor, lmax: int) -> None:
@@ -234,7 +241,7 @@ def _composite_batch(ctx: _Ctx, sel: Tensor, lmax: int) -> None:
         torch.nn.functional.threshold_(Tinc, T_MIN, 0.0)  # stop: T (1 - alpha) <= 1e-4
         w = alpha.mul_(Texc).mul_(torch.sign(Tinc))
         T[act] = _t_after(T[act], T0[:, 0], w)
-        Tc[act] = Tinc[:, -1]
+        Tc[act] = Tinc[:, -1] if ctx.t_stop <= 0 else torch.nn.functional.threshold(Tinc[:, -1], ctx.t_stop, 0.0)
         if acc is not None:
             acc[act] += torch.bmm(w.transpose(1, 2), ctx.feats[gid])
         flat = gid.reshape(-1)

@@ -137,6 +137,7 @@ def isolated_group_weights(
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
     tile_size: int = 8,
+    min_weight: float = 0.0,
 ) -> GroupWeights:
     """Per-Gaussian weights as if every instance group were rendered alone, in one pass.
 
@@ -147,6 +148,10 @@ def isolated_group_weights(
 
     Args:
         group_ids: [N] int group id per Gaussian.
+        min_weight: weights needed only above this value (the significance threshold):
+            a pixel stops once its transmittance falls to it, which ends deep rows early.
+            ``max_weight`` is exact wherever it exceeds ``min_weight`` and at most
+            ``min_weight`` elsewhere; ``sum_weight`` is then a lower bound. 0 = exact.
         (others as :func:`rasterize`)
     Returns:
         :class:`GroupWeights` with max_weight [N], sum_weight [N].
@@ -159,7 +164,7 @@ def isolated_group_weights(
         g = group_ids.long()
         g = torch.where(g < 0, g.max().clamp_min(0) + 1, g) if len(g) else g
         rows = build_rows(proj, width, height, tile_size, group_ids=g)
-        comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=False)
+        comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=False, t_stop=min_weight)
         return GroupWeights(comp.max_weight, comp.sum_weight, proj.means2d, proj.radii, proj.depths)
 
 

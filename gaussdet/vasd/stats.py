@@ -95,7 +95,9 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
             r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
             sig_all, m2, radii = r.max_weight, r.means2d, r.radii
         else:
-            r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height)
+            # Only significances above the threshold are used, so pixels may stop there.
+            r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height,
+                                       min_weight=cfg.significance_threshold)
             sig_all, m2, radii = r.max_weight, r.means2d, r.radii
         sig_all, m2, radii = sig_all.numpy(), m2.numpy(), radii.numpy()
         inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)

@@ -3,6 +3,8 @@ import pytest
 import torch
 
 from gaussdet.render import isolated_group_weights, pixel_weights, rasterize
+from gaussdet.render._raster import build_rows, composite
+from gaussdet.render.rasterize import _project
 from tests.render import oracle
 
 
@@ -67,6 +69,27 @@ def test_isolated_groups_equal_each_group_alone():
     # Occlusion matters: the full-scene weights differ from the isolated ones.
     full = rasterize(*t, W, H)
     assert (gw.sum_weight - full.sum_weight).abs().max() > 1e-2
+
+
+@pytest.mark.parametrize("min_weight", [0.2, 0.5])
+def test_isolated_groups_min_weight_keeps_weights_above_it_exact(min_weight):
+    means, quats, scales, opac, colors, vm, K, W, H = random_scene(6, n=200, dense=True)
+    groups = np.random.default_rng(1).integers(0, 3, len(means))  # few groups: deep rows
+    ref = oracle.render(means, quats, scales, opac, colors, vm, K, W, H, groups=groups)
+    t = to_t(means, quats, scales, opac, colors, vm, K)
+    above = ref[2] > min_weight
+    assert above.sum() > 20 and (~above).sum() > 20
+    gw = isolated_group_weights(t[0], t[1], t[2], t[3], torch.as_tensor(groups), t[5], t[6], W, H,
+                                min_weight=min_weight, tile_size=8)
+    # Small chunks (as in big scenes) so that stopped pixels really skip later Gaussians.
+    proj = _project(t[0], t[1], t[2], t[3], t[5], t[6], W, H, 0.3, 0.01, 1e10)
+    rows = build_rows(proj, W, H, 8, group_ids=torch.as_tensor(groups))
+    small = composite(rows, proj, W, H, 8, None, 0.99, per_pixel=False, budget=64 * 2, t_stop=min_weight)
+    for mw, sw in ((gw.max_weight.numpy(), gw.sum_weight.numpy()), (small.max_weight.numpy(), small.sum_weight.numpy())):
+        np.testing.assert_allclose(mw[above], ref[2][above], atol=1e-5)
+        assert (mw[~above] <= min_weight + 1e-6).all()
+        assert (sw <= ref[3] + 1e-6).all()  # weight is only ever lost, after the stop
+    assert (ref[3] - small.sum_weight.numpy()).max() > 1e-3  # pixels did stop early
 
 
 def test_pixel_weights_reproduce_feature_render():
