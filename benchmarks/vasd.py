@@ -4,6 +4,7 @@
     python benchmarks/vasd.py --part timing      # VASD vs the naive per-group loop, 50 and 200 groups
     python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
     python benchmarks/vasd.py --part collect --keep DIR   # score the kept masks of a quality run
+    python benchmarks/vasd.py --part bbox-evidence --keep DIR   # why the bbox baseline fails there
 
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
 GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
@@ -99,6 +100,62 @@ def collect(keep: str) -> dict:
             "note": "simulated detector and masks at default noise (synthetic benchmark)"}
 
 
+def bbox_evidence(keep: str) -> dict:
+    """Why the "GaussDet + bbox" baseline fails on the cluttered scenes: per seed of a kept
+    quality run, for the object groups (majority ground-truth instance is an object) of
+    each level: their purity, the IoU of the group's rendered-footprint box with the
+    majority object's true box in the group's top view (highest s_iv), and how often the
+    best-IoU detection there carries the right label. Reads the run's cached stages."""
+    from gaussdet.boxes import box_iou
+    from gaussdet.pipeline import Pipeline, RunConfig
+    from gaussdet.synth.sources import _bbox, instance_mask
+
+    out = {}
+    for root in sorted(Path(keep).iterdir()):
+        sd = root / "scene"
+        if not (root / "result.json").is_file():
+            continue
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
+                        mask_source="simulated", detector="simulated", views=gt["eval_frames"],
+                        seed=int(root.name.rsplit("_", 1)[1]))
+        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=False)
+        groups = pipe.groups()
+        stats = pipe.view_stats(groups)
+        det = pipe.detections("labels", cfg.labels)
+        inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
+        cat = {o["instance"]: o["category"] for o in gt["objects"]}
+        masks = {}
+        per_level = {}
+        for lv, ids in groups.levels.items():
+            st = stats[lv]
+            purity, iou_gt, right = [], [], []
+            for g in range(int(ids.max()) + 1):
+                u, c = np.unique(inst[ids == g], return_counts=True)
+                if len(u) == 0 or cat.get(int(u[c.argmax()])) is None:
+                    continue
+                maj = int(u[c.argmax()])
+                purity.append(c.max() / c.sum())
+                v = int(st.visibility[:, g].argmax())
+                name = st.view_names[v]
+                if name not in masks:
+                    masks[name] = instance_mask(sd, name)
+                gb = _bbox(masks[name] == maj)
+                fb = st.boxes[v, g].astype(np.float64)
+                iou_gt.append(float(box_iou(fb[None], gb[None])[0, 0]) if gb is not None else 0.0)
+                d = det.images.get(name)
+                if d is not None and len(d):
+                    b = int(box_iou(fb[None], d.boxes.astype(np.float64))[0].argmax())
+                    right.append(det.prompts[int(d.labels[b])] == cat[maj])
+                else:
+                    right.append(False)
+            per_level[lv] = {"object_groups": len(purity), "median_purity": round(float(np.median(purity)), 3),
+                             "median_box_iou_with_true_box": round(float(np.median(iou_gt)), 3),
+                             "best_iou_detection_label_right": round(float(np.mean(right)), 3)}
+        out[root.name] = per_level
+    return {"bbox_evidence": out}
+
+
 def timing(n_views: int = 8) -> dict:
     from gaussdet.grouping.cluster import kmeans_groups
     from gaussdet.render.rasterize import rasterize
@@ -187,7 +244,7 @@ def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["quality", "collect", "timing", "latency"], required=True)
+    ap.add_argument("--part", choices=["quality", "collect", "bbox-evidence", "timing", "latency"], required=True)
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
@@ -200,6 +257,10 @@ def main() -> None:
         if not args.keep:
             raise SystemExit("--part collect needs --keep DIR (the quality run's folder)")
         res.update(collect(args.keep))
+    elif args.part == "bbox-evidence":
+        if not args.keep:
+            raise SystemExit("--part bbox-evidence needs --keep DIR (the quality run's folder)")
+        res.update(bbox_evidence(args.keep))
     elif args.part == "timing":
         res.update(timing())
     else:
