@@ -5,6 +5,7 @@
     python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
     python benchmarks/vasd.py --part collect --keep DIR   # score the kept masks of a quality run
     python benchmarks/vasd.py --part bbox-evidence --keep DIR   # why the bbox baseline fails there
+    python benchmarks/vasd.py --part filter --keep DIR   # bilateral filter off / spatial sigma 0.5x-4x
 
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
 GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
@@ -97,6 +98,37 @@ def collect(keep: str) -> dict:
     mean = {v: {k: round(float(np.mean([p["variants"][v][k] for p in per_seed.values()])), 4)
                 for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")} for v in BENCHMARK_VARIANTS}
     return {"seeds_scored": list(per_seed), "mean": mean, "per_seed": per_seed,
+            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+
+
+def filter_variants(keep: str) -> dict:
+    """The bilateral filter's settings on every finished seed of a kept quality run
+    (cached stages; only the queries are redone): off, and spatial sigma 0.5x / 2x / 4x
+    the scene's median 16-NN distance, against the default (1x)."""
+    from gaussdet.eval.ablations import FILTER_VARIANTS, run_variants
+    from gaussdet.pipeline import Pipeline, RunConfig
+
+    per_seed = {}
+    for root in sorted(Path(keep).iterdir()):
+        sd = root / "scene"
+        if not (root / "result.json").is_file():
+            continue
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
+                        referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
+                        seed=int(root.name.rsplit("_", 1)[1]))
+        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=False)
+        table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
+                             FILTER_VARIANTS)
+        table["gaussdet"] = json.loads((root / "result.json").read_text())["variants"]["gaussdet"]
+        per_seed[root.name] = table
+    if not per_seed:
+        return {"per_seed": {}}
+    names = list(next(iter(per_seed.values())))
+    mean = {n: {k: round(float(np.mean([t[n][k] for t in per_seed.values()])), 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
+            for n in names}
+    return {"mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks at default noise (synthetic benchmark)"}
 
 
@@ -244,7 +276,7 @@ def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["quality", "collect", "bbox-evidence", "timing", "latency"], required=True)
+    ap.add_argument("--part", choices=["quality", "collect", "bbox-evidence", "filter", "timing", "latency"], required=True)
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
@@ -257,6 +289,10 @@ def main() -> None:
         if not args.keep:
             raise SystemExit("--part collect needs --keep DIR (the quality run's folder)")
         res.update(collect(args.keep))
+    elif args.part == "filter":
+        if not args.keep:
+            raise SystemExit("--part filter needs --keep DIR (the quality run's folder)")
+        res.update(filter_variants(args.keep))
     elif args.part == "bbox-evidence":
         if not args.keep:
             raise SystemExit("--part bbox-evidence needs --keep DIR (the quality run's folder)")
