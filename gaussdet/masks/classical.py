@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 SCALES = {"s": 60, "m": 200, "l": 700}
 
@@ -29,14 +28,7 @@ def classical_masks(image: np.ndarray, min_size: int = 40, scales: dict[str, int
 
 def write_classical_masks(scene, out_dir: str | Path, progress: bool = True) -> Path:
     """Segment every camera's image into ``OUT/<name>_s.npy`` (resumable, atomic files)."""
-    from gaussdet.masks.langsplat import write_mask_file
+    from gaussdet.masks.langsplat import write_mask_files
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for cam in tqdm(scene.cameras, desc="classical masks", unit="image", disable=not progress):
-        path = out_dir / f"{cam.name}_s.npy"
-        if path.is_file():
-            continue
-        img = scene.load_image(cam)
-        write_mask_file(path, classical_masks(img), img.shape[:2])
-    return out_dir
+    return write_mask_files(scene, out_dir, lambda img: (classical_masks(img), img.shape[:2]), "classical masks",
+                            progress)

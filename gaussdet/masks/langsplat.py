@@ -43,6 +43,23 @@ def write_mask_file(path: str | os.PathLike, layers: list[list[np.ndarray]], sha
     save_npy(path, seg)
 
 
+def write_mask_files(scene, out_dir: str | os.PathLike, segment, desc: str, progress: bool = True) -> Path:
+    """``OUT/<camera>_s.npy`` for every camera of ``scene``: ``segment(image)`` returns
+    (layers, (h, w)) for :func:`write_mask_file`. Files already there are kept, so an
+    interrupted run resumes where it stopped; each file is written atomically."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for cam in tqdm(scene.cameras, desc=desc, unit="image", disable=not progress):
+        path = out_dir / f"{cam.name}_s.npy"
+        if path.is_file():
+            continue
+        layers, shape = segment(scene.load_image(cam))
+        write_mask_file(path, layers, shape)
+    return out_dir
+
+
 def load_masks(folder: str | os.PathLike, cameras, max_side: int | None = 160) -> MaskSet:
     """Load ``<camera>_s.npy`` for every camera, nearest-resized to a common mask resolution.
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from gaussdet.errors import GaussDetError
 
@@ -103,7 +102,7 @@ def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.n
 def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: str = "vit_h", device: str | None = None,
                     progress: bool = True) -> Path:
     """Segment every image into ``OUT/<name>_s.npy`` (one file per image, atomic, resumable)."""
-    from gaussdet.masks.langsplat import write_mask_file
+    from gaussdet.masks.langsplat import write_mask_files
 
     if not checkpoint:
         raise GaussDetError("SAM needs --checkpoint (e.g. sam_vit_h_4b8939.pth from the segment-anything release)")
@@ -117,13 +116,8 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     sam = sam_model_registry[model_type](checkpoint=checkpoint).to(dev)
     pred = SamPredictor(sam)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for cam in tqdm(scene.cameras, desc="SAM masks", unit="image", disable=not progress):
-        path = out_dir / f"{cam.name}_s.npy"
-        if path.is_file():
-            continue
-        img = scene.load_image(cam)
+
+    def segment(img):
         if img.shape[0] > 1080:  # LangSplat: downscale to 1080p
             from PIL import Image
 
@@ -144,6 +138,6 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
                 all_lg.append(lg.cpu().numpy())
                 all_iou.append(iou.cpu().numpy())
         lg = np.concatenate(all_lg)
-        layers = levels_from_multimask(lg > pred.model.mask_threshold, np.concatenate(all_iou), lg)
-        write_mask_file(path, layers, (h, w))
-    return out_dir
+        return levels_from_multimask(lg > pred.model.mask_threshold, np.concatenate(all_iou), lg), (h, w)
+
+    return write_mask_files(scene, out_dir, segment, "SAM masks", progress)
