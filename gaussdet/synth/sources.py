@@ -52,18 +52,22 @@ def load_gt(scene_dir: str | os.PathLike) -> dict:
     if not p.is_file():
         raise GaussDetError("the simulated sources need a synthetic scene made by 'gaussdet synth' (no gt/scene.json)",
                             scene_dir)
-    return _read_json(p)
+    return _read_cached(p)
 
 
-def _read_json(path: Path):
-    """The parsed file, re-read only when it changed: the detectors ask once per image."""
+def _json_file(path: Path):
+    return json.loads(path.read_text())
+
+
+def _read_cached(path: Path, parse=_json_file):
+    """``parse(path)``, redone only when the file changed: the detectors ask once per image."""
     st = path.stat()
-    return _read_json_at(str(path.resolve()), st.st_mtime_ns, st.st_size)
+    return _parsed_at(str(path.resolve()), st.st_mtime_ns, st.st_size, parse)
 
 
 @functools.lru_cache(maxsize=8)
-def _read_json_at(path: str, mtime_ns: int, size: int):
-    return json.loads(Path(path).read_text())
+def _parsed_at(path: str, mtime_ns: int, size: int, parse):
+    return parse(Path(path))
 
 
 def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
@@ -94,7 +98,7 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
     objs = gt["objects"]
-    cams = _read_json(scene_dir / "cameras.json")
+    cams = _read_cached(scene_dir / "cameras.json")
     det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
     pidx = {p: i for i, p in enumerate(prompts)}
     for c in cams:
@@ -152,7 +156,7 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
         raise GaussDetError(f"the simulated referring detector only knows this scene's generated expressions; "
                             f"unknown: '{unknown[0]}'", scene_dir / "gt" / "scene.json")
     objs = gt["objects"]
-    cams = read_inria_cameras(scene_dir / "cameras.json")
+    cams = _read_cached(scene_dir / "cameras.json", read_inria_cameras)
     det = Detections(list(sentences), {}, {"detector": "simulated-referring", "simulated": True,
                                            "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed})
     for cam in cams:
