@@ -88,6 +88,10 @@ class RunConfig:
     def query_config(self) -> QueryConfig:
         return QueryConfig(**self.query)
 
+    def grouping_dir(self, out: str | Path) -> Path:
+        """Where this run's own grouping lives under OUT (one folder per method)."""
+        return Path(out) / ("grouping" if self.grouping == "hdbscan" else f"grouping_{self.grouping}")
+
 
 def _key(d) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
@@ -196,20 +200,15 @@ class Pipeline:
 
         c = self.cfg
         if c.groups:
-            if Path(c.groups).is_dir():  # a LaGa or OpenGaussian model folder
-                from gaussdet.grouping import importers
+            from gaussdet.grouping.importers import load_given_groups
 
-                d = Path(c.groups)
-                if list(d.rglob("multi_lvl_seg_scores.pth")):
-                    return importers.import_laga(d, len(self.scene.gaussians))
-                return importers.import_opengaussian(d, len(self.scene.gaussians))
-            return load_groups(c.groups, len(self.scene.gaussians))
+            return load_given_groups(c.groups, len(self.scene.gaussians))
         from gaussdet.grouping.cluster import GroupConfig
         from gaussdet.grouping.features import FeatureConfig
         from gaussdet.grouping.pipeline import build_groups
 
         mdir = self.mask_dir()
-        gdir = self.out / ("grouping" if c.grouping == "hdbscan" else f"grouping_{c.grouping}")
+        gdir = c.grouping_dir(self.out)
         fc = FeatureConfig(iterations=c.group_iterations, single_level=c.single_level, seed=c.seed)
         st = Stage(gdir / "groups.npz", {"scene": self.scene_key, "masks": str(mdir), "grouping": c.grouping,
                                          "k": c.kmeans_k, "features": asdict(fc), "side": c.mask_side,

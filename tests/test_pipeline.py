@@ -91,3 +91,24 @@ def test_run_bad_input(scene, tmp_path, case):
     assert r.returncode == 2, r.stderr[-1500:]
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("gaussdet: error:") and "Traceback" not in r.stderr
+
+
+def test_query_over_a_run_with_imported_laga_groups(scene, tmp_path):
+    import torch
+
+    from gaussdet.query.engine import QueryEngine
+
+    # A LaGa model folder whose groups are the scene's true instances (one level).
+    inst = np.load(scene / "gt" / "gaussians.npz")["instance_ids"]
+    ids = np.where(inst >= 0, inst, inst.max() + 1)
+    d = tmp_path / "laga" / "point_cloud" / "iteration_30000"
+    d.mkdir(parents=True)
+    torch.save([torch.nn.functional.one_hot(torch.as_tensor(ids).long()).float()], d / "multi_lvl_seg_scores.pth")
+    out = tmp_path / "o"
+    r = subprocess.run(run_args(scene, out, ["--groups", str(tmp_path / "laga")]), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    gt = json.loads((scene / "gt" / "scene.json").read_text())
+    cat = gt["object_categories"][0]
+    res = QueryEngine(out, log=lambda *a: None).answer(cat)
+    want = np.isin(inst, [o["instance"] for o in gt["objects"] if o["category"] == cat])
+    assert res.selected.sum() > 0 and (res.selected & want).sum() / (res.selected | want).sum() > 0.5

@@ -19,6 +19,16 @@ from gaussdet.errors import GaussDetError
 from gaussdet.grouping.groups import Groups, load_groups
 
 
+def load_given_groups(path: str | Path, num_gaussians: int | None = None) -> Groups:
+    """``--groups``: a ``groups.npz`` or ``.npy`` file, or a LaGa or OpenGaussian model folder."""
+    path = Path(path)
+    if path.is_dir():
+        if list(path.rglob("multi_lvl_seg_scores.pth")):
+            return import_laga(path, num_gaussians)
+        return import_opengaussian(path, num_gaussians)
+    return load_groups(path, num_gaussians)
+
+
 def _find(folder: Path, name: str) -> Path:
     hits = sorted(folder.rglob(name))
     if not hits:

@@ -22,6 +22,7 @@ from gaussdet.query.score import QueryConfig, QueryResult, score_query
 class QueryEngine:
     def __init__(self, out: str | Path, query_overrides: dict | None = None, log=print):
         from gaussdet.grouping.groups import load_groups
+        from gaussdet.grouping.importers import load_given_groups
         from gaussdet.pipeline import RunConfig
 
         self.out = Path(out)
@@ -30,11 +31,13 @@ class QueryEngine:
         if not rj.is_file():
             raise GaussDetError("not a processed GaussDet folder (no run.json; run 'gaussdet run' first)", self.out)
         self.cfg = RunConfig(**json.loads(rj.read_text()))
-        gpath = Path(self.cfg.groups) if self.cfg.groups else (
-            self.out / ("grouping" if self.cfg.grouping == "hdbscan" else f"grouping_{self.cfg.grouping}") / "groups.npz")
-        if not gpath.is_file():
-            raise GaussDetError("the run did not finish: no groups (run 'gaussdet run' again to resume)", self.out)
-        self.groups = load_groups(gpath)
+        if self.cfg.groups:  # given to the run: a groups file or a LaGa / OpenGaussian folder
+            self.groups = load_given_groups(self.cfg.groups)
+        else:
+            gpath = self.cfg.grouping_dir(self.out) / "groups.npz"
+            if not gpath.is_file():
+                raise GaussDetError("the run did not finish: no groups (run 'gaussdet run' again to resume)", self.out)
+            self.groups = load_groups(gpath)
         for lv in self.groups.levels:
             if not (self.out / "vasd" / f"labels_{lv}.npz").is_file():
                 raise GaussDetError("the run did not finish: no VASD (run 'gaussdet run' again to resume)", self.out)
@@ -86,10 +89,11 @@ class QueryEngine:
             src = Path(given) if given else p
             if src.is_file():
                 return read_coco(src).subset([text])
-        if self.cfg.detections or self.cfg.referring_detections:
-            for f in (self.cfg.detections, self.cfg.referring_detections):
-                if f and text in read_coco(f).prompts:
-                    return read_coco(f).subset([text])
+        for f in (self.cfg.detections, self.cfg.referring_detections):
+            if f:
+                dets = read_coco(f)
+                if text in dets.prompts:
+                    return dets.subset([text])
         if not self.cfg.detector:
             raise GaussDetError(f"'{text}' is not in the label space and no detector is configured for this run "
                                 f"(it used detection files); rerun with --detector NAME or add it to --labels")
