@@ -33,9 +33,30 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 
 
+def _seed_pipeline(root: Path, seed: int, record: bool = True):
+    """The pipeline of one benchmark seed (scene in ROOT/scene, run in ROOT/run) with the
+    simulated sources, every category as a query and every generated referring expression;
+    its finished stages are read back from the run folder. Returns (pipeline, ground truth)."""
+    from gaussdet.pipeline import Pipeline, RunConfig
+
+    sd = root / "scene"
+    gt = json.loads((sd / "gt" / "scene.json").read_text())
+    sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+    cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
+                    referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
+                    seed=seed)
+    return Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=record), gt
+
+
+def _kept_seeds(keep: str):
+    """(root, seed) of every finished seed of a kept quality run."""
+    for root in sorted(Path(keep).iterdir()):
+        if (root / "result.json").is_file():
+            yield root, int(root.name.rsplit("_", 1)[1])
+
+
 def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
     from gaussdet.eval.ablations import BENCHMARK_VARIANTS, run_variants
-    from gaussdet.pipeline import Pipeline, RunConfig
     from gaussdet.synth.scene import make_scene
     from gaussdet.synth.write import write_scene
 
@@ -50,12 +71,7 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
         t = time.perf_counter()
         if not (sd / "gt" / "scene.json").is_file():
             write_scene(make_scene(preset, seed), sd, progress=False)
-        gt = json.loads((sd / "gt" / "scene.json").read_text())
-        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
-                        referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
-                        seed=seed)
-        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None)
+        pipe, gt = _seed_pipeline(root, seed)
         pipe.run(write_outputs=False)
         table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
                              BENCHMARK_VARIANTS)
@@ -106,19 +122,11 @@ def filter_variants(keep: str) -> dict:
     (cached stages; only the queries are redone): off, and spatial sigma 0.5x / 2x / 4x
     the scene's median 16-NN distance, against the default (1x)."""
     from gaussdet.eval.ablations import FILTER_VARIANTS, run_variants
-    from gaussdet.pipeline import Pipeline, RunConfig
 
     per_seed = {}
-    for root in sorted(Path(keep).iterdir()):
+    for root, seed in _kept_seeds(keep):
         sd = root / "scene"
-        if not (root / "result.json").is_file():
-            continue
-        gt = json.loads((sd / "gt" / "scene.json").read_text())
-        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
-                        referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
-                        seed=int(root.name.rsplit("_", 1)[1]))
-        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=False)
+        pipe, gt = _seed_pipeline(root, seed, record=False)
         table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
                              FILTER_VARIANTS)
         table["gaussdet"] = json.loads((root / "result.json").read_text())["variants"]["gaussdet"]
@@ -139,22 +147,15 @@ def bbox_evidence(keep: str) -> dict:
     majority object's true box in the group's top view (highest s_iv), and how often the
     best-IoU detection there carries the right label. Reads the run's cached stages."""
     from gaussdet.boxes import box_iou
-    from gaussdet.pipeline import Pipeline, RunConfig
     from gaussdet.synth.sources import _bbox, instance_mask
 
     out = {}
-    for root in sorted(Path(keep).iterdir()):
+    for root, seed in _kept_seeds(keep):
         sd = root / "scene"
-        if not (root / "result.json").is_file():
-            continue
-        gt = json.loads((sd / "gt" / "scene.json").read_text())
-        cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
-                        mask_source="simulated", detector="simulated", views=gt["eval_frames"],
-                        seed=int(root.name.rsplit("_", 1)[1]))
-        pipe = Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=False)
+        pipe, gt = _seed_pipeline(root, seed, record=False)
         groups = pipe.groups()
         stats = pipe.view_stats(groups)
-        det = pipe.detections("labels", cfg.labels)
+        det = pipe.detections("labels", pipe.cfg.labels)
         inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
         cat = {o["instance"]: o["category"] for o in gt["objects"]}
         masks = {}

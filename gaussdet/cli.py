@@ -292,7 +292,9 @@ def cmd_run(args) -> int:
 def cmd_query(args) -> int:
     import time
 
+    from gaussdet.eval.common import query_filename
     from gaussdet.query.engine import QueryEngine
+    from gaussdet.utils.atomic import save_npy
 
     eng = QueryEngine(args.out, {"select_threshold": args.threshold} if args.threshold is not None else None)
     results = {}
@@ -301,15 +303,11 @@ def cmd_query(args) -> int:
         r = eng.answer(text)
         dt = time.perf_counter() - t
         results[text] = r
-        from gaussdet.eval.common import query_filename
-        from gaussdet.utils.atomic import save_npy
-
         save_npy(Path(args.out) / "scores" / f"{query_filename(text)}.npy", r.scores)
         print(f"{text}: {int(r.selected.sum())} Gaussians selected ({dt * 1000:.0f} ms)")
     if args.segments or args.views:
         pipe = eng.pipeline()
         if args.segments:
-            from gaussdet.eval.common import query_filename
             from gaussdet.io.gaussians import write_ply
 
             for q, r in results.items():

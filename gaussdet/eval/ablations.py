@@ -18,12 +18,13 @@ from pathlib import Path
 
 from gaussdet.eval.lerf_ovs import evaluate_lerf_ovs
 from gaussdet.eval.ref_lerf import evaluate_ref_lerf
+from gaussdet.vasd.stats import DEFAULT_KS
 
 DEFAULT_VARIANTS = ("gaussdet", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "sum-norm")
 FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 # Every single K of the paper's ensemble (0 = all views): the synthetic benchmark's full table.
-BENCHMARK_VARIANTS = ("gaussdet", "no-sbr", "topk-20", "topk-40", "topk-60", "topk-80", "topk-120", "topk-0",
-                      "bbox", "kmeans", "occlusion-aware", "sum-norm")
+BENCHMARK_VARIANTS = ("gaussdet", "no-sbr", *(f"topk-{k}" for k in DEFAULT_KS), "bbox", "kmeans", "occlusion-aware",
+                      "sum-norm")
 
 
 def run_variants(pipe, views: list[str], out_root: str | Path, lerf_labels: str | Path | None,

@@ -93,13 +93,11 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
         vm, K = camera_tensors(cam)
         if cfg.occlusion_aware:
             r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
-            sig_all, m2, radii = r.max_weight, r.means2d, r.radii
         else:
             # Only significances above the threshold are used, so pixels may stop there.
             r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height,
                                        min_weight=cfg.significance_threshold)
-            sig_all, m2, radii = r.max_weight, r.means2d, r.radii
-        sig_all, m2, radii = sig_all.numpy(), m2.numpy(), radii.numpy()
+        sig_all, m2, radii = r.max_weight.numpy(), r.means2d.numpy(), r.radii.numpy()
         inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
         valid = opaque & (sig_all > cfg.significance_threshold) & inside & (radii > 0).all(1) & (gids >= 0)
         idx = np.nonzero(valid)[0].astype(np.int32)
