@@ -191,7 +191,7 @@ def bbox_evidence(keep: str) -> dict:
 
 def timing(n_views: int = 8) -> dict:
     from gaussdet.grouping.cluster import kmeans_groups
-    from gaussdet.render.rasterize import rasterize
+    from gaussdet.render.rasterize import isolated_group_weights, rasterize
     from gaussdet.render.view import camera_tensors, scene_tensors
     from gaussdet.synth.scene import make_scene
     from gaussdet.vasd import compute_view_stats
@@ -206,6 +206,19 @@ def timing(n_views: int = 8) -> dict:
         t = time.perf_counter()
         ours = compute_view_stats(st, cams, gids, "0", progress=False)
         t_ours = time.perf_counter() - t
+        # The isolated-groups pass alone, exact vs stopping pixels at the significance threshold.
+        gt = torch.as_tensor(gids)
+        t_pass = {}
+        same_valid = True
+        for mw in (0.0, 0.2):
+            t = time.perf_counter()
+            w = [isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, *camera_tensors(c), c.width,
+                                        c.height, min_weight=mw).max_weight for c in cams]
+            t_pass[mw] = time.perf_counter() - t
+            if mw == 0.0:
+                exact = w
+            else:
+                same_valid = all(bool(((a > 0.2) == (b > 0.2)).all()) for a, b in zip(exact, w))
         t = time.perf_counter()
         naive_sig = np.zeros(len(st), np.float32)
         vis = np.zeros((len(cams), G))
@@ -241,7 +254,11 @@ def timing(n_views: int = 8) -> dict:
                               "naive_masked_s": round(t_masked, 2),
                               "speedup_vs_subset_loop": round(t_naive / t_ours, 1),
                               "speedup_vs_masked_loop": round(t_masked / t_ours, 1),
-                              "max_visibility_difference": max(same, float(np.abs(vis_m - ours.visibility).max()))}
+                              "max_visibility_difference": max(same, float(np.abs(vis_m - ours.visibility).max())),
+                              "isolated_pass_exact_s": round(t_pass[0.0], 2),
+                              "isolated_pass_significance_stop_s": round(t_pass[0.2], 2),
+                              "significance_stop_speedup": round(t_pass[0.0] / t_pass[0.2], 2),
+                              "significance_stop_same_valid_gaussians": same_valid}
     out["target"] = "speedup >= 20 at 200 groups"
     return out
 
