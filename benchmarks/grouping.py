@@ -46,7 +46,7 @@ def quality(groups_levels, gt, seen) -> dict:
 
 
 def run(preset: str, iterations: int, noise_levels, seed: int = 0) -> dict:
-    from gaussdet.grouping.cluster import GroupConfig, group_gaussians
+    from gaussdet.grouping.cluster import ClusterConfig, group_gaussians
     from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights
     from gaussdet.io.scene import load_scene
     from gaussdet.masks import load_masks
@@ -77,9 +77,9 @@ def run(preset: str, iterations: int, noise_levels, seed: int = 0) -> dict:
             t_train = time.perf_counter() - t
             tg, _ = prepare_targets(ms, s.cameras, cfg, dedup=False)
             t = time.perf_counter()
-            g = group_gaussians(f, W, tg, lv, False, GroupConfig(), progress=False)
+            g = group_gaussians(f, W, tg, lv, False, ClusterConfig(), progress=False)
             t_cluster = time.perf_counter() - t
-            gf = group_gaussians(f, W, tg, lv, False, GroupConfig(assignment="feature"), progress=False)
+            gf = group_gaussians(f, W, tg, lv, False, ClusterConfig(group_assignment="feature"), progress=False)
             seen = sum(torch.sparse.mm(w.Wt, torch.ones(w.shape[0], 1))[:, 0] for w in W).numpy() > 0.05
             res[name] = {
                 "noise": noise.__dict__,

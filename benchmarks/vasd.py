@@ -37,15 +37,15 @@ def _seed_pipeline(root: Path, seed: int, record: bool = True):
     """The pipeline of one benchmark seed (scene in ROOT/scene, run in ROOT/run) with the
     simulated sources, every category as a query and every generated referring expression;
     its finished stages are read back from the run folder. Returns (pipeline, ground truth)."""
-    from gaussdet.pipeline import Pipeline, RunConfig
+    from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
 
     sd = root / "scene"
     gt = json.loads((sd / "gt" / "scene.json").read_text())
     sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-    cfg = RunConfig(scene=str(sd), labels=gt["object_categories"], queries=gt["object_categories"],
-                    referring=sents, mask_source="simulated", detector="simulated", views=gt["eval_frames"],
-                    seed=seed)
-    return Pipeline(cfg, root / "run", progress=False, log=lambda *a: None, record=record), gt
+    cfg = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
+                    masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
+                    views=gt["eval_frames"], seed=seed)
+    return Pipeline(open_scene(sd), cfg, root / "run", progress=False, log=lambda *a: None, record=record), gt
 
 
 def _kept_seeds(keep: str):
@@ -155,7 +155,7 @@ def bbox_evidence(keep: str) -> dict:
         pipe, gt = _seed_pipeline(root, seed, record=False)
         groups = pipe.groups()
         stats = pipe.view_stats(groups)
-        det = pipe.detections("labels", pipe.cfg.labels)
+        det = pipe.detections("labels", pipe.config.labels)
         inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
         cat = {o["instance"]: o["category"] for o in gt["objects"]}
         masks = {}

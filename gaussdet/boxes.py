@@ -1,4 +1,5 @@
-"""Axis-aligned box geometry shared by detectors, VASD and the synthetic checks."""
+"""Axis-aligned box geometry shared by detectors, SAM masks, VASD and the synthetic checks:
+IoU and (class-wise) greedy non-maximum suppression."""
 
 from __future__ import annotations
 
@@ -14,3 +15,25 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
     area = lambda z: (z[:, 2] - z[:, 0]) * (z[:, 3] - z[:, 1])  # noqa: E731
     return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Greedy NMS; returns kept indices sorted by descending score."""
+    order = np.argsort(-scores, kind="stable")
+    keep = []
+    while len(order):
+        i = order[0]
+        keep.append(i)
+        if len(order) == 1:
+            break
+        ov = box_iou(boxes[i][None].astype(np.float64), boxes[order[1:]].astype(np.float64))[0]
+        order = order[1:][ov <= iou]
+    return np.asarray(keep, np.int64)
+
+
+def classwise_nms(boxes, labels, scores, iou):
+    keep = []
+    for c in np.unique(labels):
+        idx = np.nonzero(labels == c)[0]
+        keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
+    return np.sort(np.asarray(keep, np.int64))

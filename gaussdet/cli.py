@@ -1,16 +1,59 @@
 """The ``gaussdet`` command line: a thin layer over the package.
 
-Every user-facing error is one line on stderr and exit status 2 (see errors.py).
+Every command builds its configuration once from the arguments and hands it to the
+package (``open_scene``, ``Pipeline``, ...). Every user-facing error is one line on
+stderr and exit status 2 (see errors.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import time
+from dataclasses import asdict
 from pathlib import Path
 
+import torch
+
+from gaussdet import __version__
+from gaussdet import eval as ev
+from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
+from gaussdet.demo import run_demo
+from gaussdet.detect import available_detectors, detect_scene
 from gaussdet.errors import GaussDetError
+from gaussdet.grouping import importers
+from gaussdet.grouping.build import GroupingConfig, build_groups, write_group_ply
+from gaussdet.grouping.cluster import ClusterConfig
+from gaussdet.grouping.features import FeatureConfig
+from gaussdet.grouping.groups import save_groups
+from gaussdet.io.detections import write_coco
+from gaussdet.io.info import scene_info
+from gaussdet.io.scene import SceneConfig, open_scene
+from gaussdet.labelmap import build_label_map, label_map_image
+from gaussdet.masks import load_masks
+from gaussdet.masks.importer import import_language_features
+from gaussdet.pipeline import Pipeline, build_detector, write_masks
+from gaussdet.query.score import QueryConfig
+from gaussdet.render.alignment import alignment_check
+from gaussdet.render.view import render_view, scene_tensors, to_uint8
+from gaussdet.store import Fingerprints, array_digest, digest
+from gaussdet.synth.scene import PRESETS, make_scene
+from gaussdet.synth.write import write_scene
+from gaussdet.utils.atomic import save_png
+from gaussdet.vasd.stats import VASDConfig
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown for every option; the examples in the epilog kept as written."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line too (exit 2), like every other error."""
+
+    def error(self, message):
+        self.exit(2, f"gaussdet: error: {message} (see '{self.prog} --help')\n")
 
 
 def _scene_args(p: argparse.ArgumentParser) -> None:
@@ -25,43 +68,59 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--downscale", type=int, default=1, help="use images_<d> and scale the intrinsics by 1/d")
 
 
-def _open_scene(args):
-    from gaussdet.io.scene import load_scene
+def _scene_config(args) -> SceneConfig:
+    return SceneConfig(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
+                       dataparser_transforms=args.dataparser_transforms, gsplat_normalize=args.gsplat_normalize,
+                       downscale=args.downscale, drop_invalid=args.drop_invalid)
 
-    scene = load_scene(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
-                       drop_invalid=args.drop_invalid, dataparser_transforms=args.dataparser_transforms,
-                       gsplat_normalize=args.gsplat_normalize, downscale=args.downscale)
-    return scene
+
+def _clean(v):
+    """Numbers as people read them: floats rounded, no None."""
+    if isinstance(v, float):
+        return float(f"{v:.4g}")
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    return v
 
 
 # ---------------------------------------------------------------------------------------
 def cmd_info(args) -> int:
-    from gaussdet.io.info import scene_info
-
-    from gaussdet.io.trainers import alignment_check
-
-    scene = _open_scene(args)
+    scene = open_scene(_scene_config(args))
     info = scene_info(scene)
+    names = [c.name for c in scene.cameras]
+    info["cameras"] = names[:5] + (["..."] if len(names) > 5 else [])
+    warnings = []
     if scene.cameras and not args.no_check:
         chk = alignment_check(scene)
-        info["alignment"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in chk.items()}
-        for w in chk["warnings"]:
-            print(f"warning: {w}", file=sys.stderr)
+        warnings = chk.pop("warnings")
+        info["alignment"] = _clean(chk)
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(info))
+        return 0
+    for k, v in _clean(info).items():
+        if v is None or v == []:
+            continue
+        if isinstance(v, list):
+            v = ", ".join(map(str, v))
+        elif isinstance(v, dict):
+            v = ", ".join(f"{a} {b}" for a, b in v.items())
+        print(f"{k:>18}: {v}")
+    if not scene.cameras:
+        verdict = "Gaussians only: give a folder with cameras to run GaussDet"
+    elif warnings:
+        verdict = "check the warnings above before running GaussDet"
     else:
-        for k, v in info.items():
-            print(f"{k:>18}: {v}")
+        verdict = "ready for 'gaussdet run'" if args.no_check or "alignment" in info else "ready"
+    print(f"{'verdict':>18}: {verdict}")
     return 0
 
 
 def cmd_render(args) -> int:
-    import torch
-
-    from gaussdet.render.view import render_view, scene_tensors, to_uint8
-    from gaussdet.utils.atomic import save_png
-
-    scene = _open_scene(args)
+    scene = open_scene(_scene_config(args))
     if not scene.cameras:
         raise GaussDetError("scene has no cameras", args.scene)
     cam = scene.camera(args.camera)
@@ -83,9 +142,6 @@ def cmd_render(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from gaussdet.synth.scene import PRESETS, make_scene
-    from gaussdet.synth.write import write_scene
-
     if args.preset not in PRESETS:
         raise GaussDetError(f"unknown preset '{args.preset}' (choose from {', '.join(PRESETS)})")
     scene = make_scene(args.preset, args.seed)
@@ -96,8 +152,6 @@ def cmd_synth(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from gaussdet import eval as ev
-
     if args.benchmark == "lerf-ovs":
         res = ev.evaluate_lerf_ovs(args.pred, args.labels, args.scores)
         rows = [(it.get("scene", ""), it["frame"], it["query"], it["iou"]) for it in res["items"]]
@@ -137,45 +191,29 @@ def _prompts(args) -> list[str]:
         p = Path(args.prompts_file)
         if not p.is_file():
             raise GaussDetError("prompts file not found", p)
-        return [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+        try:
+            return [ln.strip() for ln in p.read_text(encoding="utf-8-sig").splitlines() if ln.strip()]
+        except UnicodeDecodeError:
+            raise GaussDetError("prompts file is not UTF-8 text", p) from None
     return _split(args.prompts)
 
 
 def cmd_masks(args) -> int:
-    scene = _open_scene(args)
+    scene = open_scene(_scene_config(args))
     out = Path(args.out)
     if args.import_dir:
-        from gaussdet.masks import load_masks
-        from gaussdet.masks.importer import import_language_features
-
         n = import_language_features(args.import_dir, out, scene.cameras)
         load_masks(out, scene.cameras, max_side=None)  # validates every file
         print(f"imported {n} mask files from {args.import_dir} -> {out}")
         return 0
-    if args.source == "classical":
-        from gaussdet.masks.classical import write_classical_masks
-
-        scene.check_images()
-        write_classical_masks(scene, out)
-    elif args.source == "sam":
-        from gaussdet.masks.sam import write_sam_masks
-
-        scene.check_images()
-        write_sam_masks(scene, out, checkpoint=args.checkpoint, model_type=args.model_type, device=args.device)
-    elif args.source == "simulated":
-        from gaussdet.synth.sources import simulated_masks
-
-        print("simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
-        simulated_masks(args.scene, out)
+    write_masks(scene, MaskConfig(source=args.source, checkpoint=args.checkpoint, model_type=args.model_type,
+                                  device=args.device), out)
     print(f"wrote masks for {len(scene.cameras)} views -> {out}")
     return 0
 
 
 def cmd_group(args) -> int:
-    from gaussdet.grouping import importers
-    from gaussdet.grouping.groups import save_groups
-
-    scene = _open_scene(args)
+    scene = open_scene(_scene_config(args))
     out = Path(args.out)
     n = len(scene.gaussians)
     if args.import_laga or args.import_opengaussian or args.import_npy:
@@ -185,63 +223,61 @@ def cmd_group(args) -> int:
             g = importers.import_opengaussian(args.import_opengaussian, n)
         else:
             g = importers.import_npy(args.import_npy, n)
-        save_groups(out / "groups.npz", g)
     else:
-        from gaussdet.grouping.cluster import GroupConfig
-        from gaussdet.grouping.features import FeatureConfig
-        from gaussdet.grouping.pipeline import build_groups
-
         if not args.masks:
             raise GaussDetError("give --masks DIR (or --import-laga / --import-opengaussian / --import-npy)")
-        g, tm = build_groups(scene, args.masks, out, FeatureConfig(iterations=args.iterations,
-                             single_level=args.single_level, seed=args.seed), GroupConfig(assignment=args.assignment),
-                             args.mask_side, args.method, args.k, write_ply=args.group_ply)
+        cfg = GroupingConfig(method=args.method, k=args.k, mask_side=args.mask_side,
+                             features=FeatureConfig(iterations=args.iterations, single_level=args.single_level,
+                                                    seed=args.seed),
+                             cluster=ClusterConfig(group_assignment=args.assignment))
+        fp = Fingerprints(out / ".gaussdet" / "fingerprints.json")
+        gs = scene.gaussians
+        key = digest([array_digest(gs.means, gs.log_scales, gs.quats_raw, gs.opacity_logits),
+                      fp.folder(args.masks, "*.npy"), asdict(cfg.features), cfg.mask_side])
+        g, tm = build_groups(scene, args.masks, cfg, (out / "features.npz", key))
         print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in tm.items()))
-    if args.group_ply and (args.import_laga or args.import_opengaussian or args.import_npy):
-        from gaussdet.grouping.pipeline import write_group_ply
-
+    save_groups(out / "groups.npz", g)
+    if args.group_ply:
         for lv, ids in g.levels.items():
             write_group_ply(out / f"groups_{lv}.ply", scene.gaussians, ids)
     print(f"wrote {out / 'groups.npz'}: " + ", ".join(f"level {k}: {g.num_groups(k)} groups" for k in g.levels))
     return 0
 
 
-def _detector_opts(args) -> dict:
-    opts = {}
-    for k in ("model", "endpoint", "api_key", "threshold", "text_threshold", "nms_iou", "device", "concurrency",
-              "max_new_tokens"):
-        v = getattr(args, k, None)
-        if v is not None:
-            opts[k] = v
-    return opts
+def _detector_config(args, **files) -> DetectorConfig:
+    return DetectorConfig(name=args.detector, model=args.model, endpoint=args.endpoint, api_key=args.api_key,
+                          threshold=args.threshold, text_threshold=args.text_threshold, nms_iou=args.nms_iou,
+                          device=args.device, concurrency=args.concurrency, max_new_tokens=args.max_new_tokens,
+                          timeout=args.timeout, retries=args.retries, batch_size=args.batch_size, **files)
 
 
 def cmd_detect(args) -> int:
-    from gaussdet.detect import detect_scene, make_detector
-    from gaussdet.io.detections import write_coco
-
-    scene = _open_scene(args)
     prompts = _prompts(args)
     if not prompts:
         raise GaussDetError("no prompts (give --prompts \"a;b;c\" or --prompts-file)")
-    opts = _detector_opts(args)
-    if args.detector == "simulated":
-        opts = {"scene_dir": args.scene, "seed": args.seed}
-    det_obj = make_detector(args.detector, **opts)
+    if not args.detector:
+        raise GaussDetError(f"give --detector ({', '.join(available_detectors())})")
+    dcfg = _detector_config(args)
+    scene = open_scene(_scene_config(args))
+    det_obj = build_detector(dcfg, scene, args.seed)
     if det_obj.simulated:
         print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
-    if not det_obj.simulated:
+        det_obj.check_prompts(prompts)
+    else:
         scene.check_images()
+    if hasattr(det_obj, "time_bound"):
+        n = len(scene.cameras) * (len(prompts) if det_obj.per_prompt else 1)
+        print(f"{n} requests, {det_obj.concurrency} in flight: at most {det_obj.request_bound():.0f} s each "
+              f"({dcfg.retries + 1} tries of {dcfg.timeout:g} s), {det_obj.time_bound(n):.0f} s in all", flush=True)
     cache = Path(args.cache) if args.cache else Path(args.out).with_suffix("").parent / ".gaussdet_detect_cache"
-    det = detect_scene(scene, det_obj, prompts, cache)
+    det = detect_scene(scene, det_obj, prompts, cache, batch_size=args.batch_size)
     write_coco(args.out, det)
     n = sum(len(d) for d in det.images.values())
+    dropped = det.info.get("dropped", {})
+    why = (" (" + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")") if dropped else ""
     print(f"wrote {n} detections on {len(det.images)} images -> {args.out} "
-          f"({det.info.get('dropped_boxes', 0)} bad boxes dropped)")
+          f"({det.info.get('dropped_boxes', 0)} bad boxes dropped{why})")
     if args.label_maps:
-        from gaussdet.labelmap import build_label_map, label_map_image
-        from gaussdet.utils.atomic import save_png
-
         for cam in scene.cameras:
             lm = build_label_map(det.images[cam.name], cam.width, cam.height)
             img = scene.load_image(cam) if scene.images_dir else None
@@ -250,103 +286,107 @@ def cmd_detect(args) -> int:
     return 0
 
 
-def _run_config(args):
-    from gaussdet.pipeline import RunConfig
-
+def run_config(args) -> RunConfig:
+    """The :class:`RunConfig` of ``gaussdet run``'s arguments."""
     labels = _split(args.labels)
-    vasd = {"sbr": not args.no_sbr, "occlusion_aware": args.occlusion_aware}
-    if args.topk is not None:
-        vasd["ks"] = [args.topk]
-    query = {"score_norm": args.score_norm}
-    if args.topk is not None:
-        query["topk"] = args.topk
-    opts = {"detector": _detector_opts(args)}
-    if args.mask_source == "sam":
-        opts["sam"] = {"checkpoint": args.checkpoint, "model_type": args.model_type}
+    ks = (args.topk,) if args.topk is not None else VASDConfig().ks
     return RunConfig(
-        scene=args.scene, labels=labels, dataparser_transforms=args.dataparser_transforms,
-        gsplat_normalize=args.gsplat_normalize, downscale=args.downscale, queries=_split(args.queries) if args.queries else list(labels),
-        referring=_split(args.referring), images=args.images, iteration=args.iteration, ply=args.ply,
-        masks=args.masks, mask_source=args.mask_source, groups=args.groups, grouping=args.grouping,
-        single_level=args.single_level, group_iterations=args.iterations, detector=args.detector,
-        detector_options=opts, detections=args.detections, referring_detections=args.referring_detections,
-        views=args.views.split(",") if args.views else None, vasd=vasd, query=query, assign=args.assign,
-        seed=args.seed)
+        labels=tuple(labels), queries=tuple(_split(args.queries)) if args.queries else None,
+        referring=tuple(_split(args.referring)), views=tuple(args.views.split(",")) if args.views else None,
+        scene=_scene_config(args),
+        masks=MaskConfig(path=args.masks, source=args.mask_source, checkpoint=args.checkpoint,
+                         model_type=args.model_type),
+        grouping=GroupingConfig(method=args.grouping, given=args.groups,
+                                features=FeatureConfig(iterations=args.iterations, single_level=args.single_level,
+                                                       seed=args.seed)),
+        detector=_detector_config(args, detections=args.detections, referring_detections=args.referring_detections),
+        vasd=VASDConfig(sbr=not args.no_sbr, occlusion_aware=args.occlusion_aware, ks=ks),
+        query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
+        label_assignment=args.assign, seed=args.seed)
 
 
 def cmd_run(args) -> int:
-    from gaussdet.pipeline import Pipeline
-
-    cfg = _run_config(args)
-    if not cfg.masks and not cfg.mask_source and not cfg.groups:
+    cfg = run_config(args)
+    if not cfg.masks.path and not cfg.masks.source and not cfg.grouping.given:
         raise GaussDetError("give --masks DIR, --mask-source sam|classical|simulated, or --groups FILE")
-    res = Pipeline(cfg, args.out).run()
-    n = len(res["results"])
-    print(f"answered {n} queries -> {args.out} (scores/, segments/, masks/, overlays/)")
-    for q, r in res["results"].items():
+    res = Pipeline(open_scene(cfg.scene), cfg, args.out).run()
+    print(f"answered {len(res.results)} queries -> {args.out} (scores/, segments/, masks/, overlays/)")
+    for q, r in res.results.items():
         print(f"  {q}: {int(r.selected.sum())} Gaussians selected")
-    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
+    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()))
     return 0
 
 
 def cmd_query(args) -> int:
-    import time
-
-    from gaussdet.eval.common import query_filename
-    from gaussdet.query.engine import QueryEngine
-    from gaussdet.utils.atomic import save_npy
-
-    eng = QueryEngine(args.out, {"select_threshold": args.threshold} if args.threshold is not None else None)
+    pipe = Pipeline.open(args.out, query_overrides={"select_threshold": args.threshold} if args.threshold is not None
+                         else None)
     results = {}
     for text in args.text:
         t = time.perf_counter()
-        r = eng.answer(text)
+        r = pipe.answer(text)
         dt = time.perf_counter() - t
         results[text] = r
-        save_npy(Path(args.out) / "scores" / f"{query_filename(text)}.npy", r.scores)
+        pipe.store.save_scores(text, r.scores)
         print(f"{text}: {int(r.selected.sum())} Gaussians selected ({dt * 1000:.0f} ms)")
-    if args.segments or args.views:
-        pipe = eng.pipeline()
-        if args.segments:
-            from gaussdet.io.gaussians import write_ply
-
-            for q, r in results.items():
-                write_ply(Path(args.out) / "segments" / f"{query_filename(q)}.ply", pipe.scene.gaussians.subset(r.selected))
-        if args.views:
-            from gaussdet.pipeline import render_query_masks
-
-            views = [c.name for c in pipe.scene.cameras] if args.views == "all" else args.views.split(",")
-            render_query_masks(pipe, results, views, Path(args.out) / "masks", Path(args.out) / "overlays")
+    if args.segments:
+        for q, r in results.items():
+            pipe.store.save_segment(q, pipe.scene.gaussians.subset(r.selected))
+    if args.views:
+        views = [c.name for c in pipe.scene.cameras] if args.views == "all" else args.views.split(",")
+        pipe.render_masks(results, views)
     return 0
 
 
 def cmd_view(args) -> int:
-    from gaussdet.viewer import GaussDetViewer
+    from gaussdet.viewer import GaussDetViewer  # viser is an optional extra
 
     GaussDetViewer(args.out, host=args.host, port=args.port, max_splats=args.max_splats).serve_forever()
     return 0
 
 
 def cmd_demo(args) -> int:
-    from gaussdet.demo import run_demo
-
     run_demo(args.out, preset=args.preset, seed=args.seed)
     return 0
 
 
 # ---------------------------------------------------------------------------------------
+def _det_opts(p):
+    p.add_argument("--detector", choices=available_detectors(), help="the 2D detector backend")
+    p.add_argument("--model", help="weights: a local path or a hub name (default: the backend's)")
+    p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai)")
+    p.add_argument("--api-key", help="bearer token for --endpoint (or $GAUSSDET_API_KEY; never saved)")
+    p.add_argument("--threshold", type=float, help="score threshold (default: the backend's)")
+    p.add_argument("--text-threshold", type=float, help="Grounding DINO text threshold (default: 0.25)")
+    p.add_argument("--nms-iou", type=float, help="class-wise NMS IoU (default: the backend's)")
+    p.add_argument("--device", help="torch device for the model, e.g. cuda:0 (default: the backend's choice)")
+    p.add_argument("--concurrency", type=int, help="qwen-openai: requests in flight (default: 8)")
+    p.add_argument("--max-new-tokens", type=int, help="Qwen2.5-VL reply length (default: 512)")
+    p.add_argument("--timeout", type=float, default=60.0, help="qwen-openai: seconds per request")
+    p.add_argument("--retries", type=int, default=2,
+                   help="qwen-openai: further tries on connection errors, 429 and 5xx (with backoff)")
+    p.add_argument("--batch-size", type=int, help="images handed to the detector at once (default: the backend's)")
+
+
+def _sub(sub, name, help, example, **kw):
+    return sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}", formatter_class=_Help,
+                          **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="gaussdet", description=__doc__.splitlines()[0])
-    ap.add_argument("--version", action="version", version=f"gaussdet {__import__('gaussdet').__version__}")
+    ap = _Parser(prog="gaussdet", description=__doc__.splitlines()[0], formatter_class=_Help,
+                                 epilog="start with:\n  gaussdet demo\n  gaussdet info output/garden")
+    ap.add_argument("--version", action="version", version=f"gaussdet {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("info", help="what a scene folder or PLY holds")
+    p = _sub(sub, "info", "what a scene folder or PLY holds, and whether cameras and Gaussians line up",
+             "gaussdet info output/garden")
     _scene_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-check", action="store_true", help="skip the camera/Gaussian alignment check")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("render", help="render one camera of a scene to PNG")
+    p = _sub(sub, "render", "render one camera of a scene to PNG",
+             "gaussdet render output/garden --camera DSC07956 --out view.png")
     _scene_args(p)
     p.add_argument("--camera", required=True, help="camera (image) name")
     p.add_argument("--out", required=True, help="output PNG")
@@ -356,32 +396,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("R", "G", "B"))
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("synth", help="make a synthetic benchmark scene with ground truth")
+    p = _sub(sub, "synth", "make a synthetic benchmark scene with ground truth",
+             "gaussdet synth scenes/small --preset small --seed 0")
     p.add_argument("out", help="output folder")
-    p.add_argument("--preset", default="small", help="tiny | small (default) | medium | cluttered")
+    p.add_argument("--preset", default="small", choices=list(PRESETS))
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser("masks", help="2D instance masks (_s.npy) for every view")
+    p = _sub(sub, "masks", "2D instance masks (LangSplat _s.npy) for every view",
+             "gaussdet masks output/garden --source sam --checkpoint sam_vit_h_4b8939.pth --out masks/")
     _scene_args(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder of <view>_s.npy")
     p.add_argument("--source", default="classical", choices=["sam", "classical", "simulated"])
     p.add_argument("--import", dest="import_dir", help="an existing language_features/ folder (LangSplat/LaGa/OpenGaussian)")
     p.add_argument("--checkpoint", help="SAM checkpoint file (sam_vit_h_4b8939.pth)")
-    p.add_argument("--model-type", default="vit_h")
-    p.add_argument("--device", default=None)
+    p.add_argument("--model-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"])
+    p.add_argument("--device", default=None, help="torch device for SAM (default: cuda if available)")
     p.set_defaults(func=cmd_masks)
 
-    p = sub.add_parser("group", help="instance groups (groups.npz) from masks, or imported")
+    p = _sub(sub, "group", "instance groups (groups.npz) from masks, or imported",
+             "gaussdet group output/garden --masks masks/ --out groups/")
     _scene_args(p)
     p.add_argument("--out", required=True, help="output folder (groups.npz)")
     p.add_argument("--masks", help="folder of <view>_s.npy")
-    p.add_argument("--iterations", type=int, default=400)
+    p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
     p.add_argument("--mask-side", type=int, default=120, help="longest side of the training mask resolution")
     p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
     p.add_argument("--method", default="hdbscan", choices=["hdbscan", "kmeans"])
     p.add_argument("--k", type=int, default=64, help="clusters for --method kmeans")
-    p.add_argument("--assignment", default="rendered", choices=["rendered", "feature"])
+    p.add_argument("--assignment", default="rendered", choices=["rendered", "feature"],
+                   help="which Gaussian feature meets the cluster centres (feature = LaGa's)")
     p.add_argument("--import-laga", help="LaGa model folder")
     p.add_argument("--import-opengaussian", help="OpenGaussian model folder")
     p.add_argument("--import-npy", help="a .npy of group ids")
@@ -389,46 +433,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_group)
 
-    def det_opts(p):
-        p.add_argument("--detector", help="qwen, qwen-openai, owlv2, grounding-dino, yolo-world, simulated")
-        p.add_argument("--model", help="weights: a local path or a hub name")
-        p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai)")
-        p.add_argument("--api-key")
-        p.add_argument("--threshold", type=float)
-        p.add_argument("--text-threshold", type=float)
-        p.add_argument("--nms-iou", type=float)
-        p.add_argument("--device")
-        p.add_argument("--concurrency", type=int)
-        p.add_argument("--max-new-tokens", type=int)
-
-    p = sub.add_parser("detect", help="run a 2D detector over every view (cached, resumable)")
+    p = _sub(sub, "detect", "run a 2D detector over every view (cached, resumable)",
+             'gaussdet detect output/garden --detector qwen-openai --endpoint http://localhost:8000/v1 '
+             '--prompts "vase;table" --out dets.json')
     _scene_args(p)
-    det_opts(p)
+    _det_opts(p)
     p.add_argument("--prompts", help='"a;b;c"')
-    p.add_argument("--prompts-file")
+    p.add_argument("--prompts-file", help="one prompt per line")
     p.add_argument("--out", required=True, help="COCO-style JSON")
     p.add_argument("--cache", help="cache folder (default: next to --out)")
     p.add_argument("--label-maps", help="also write coloured label maps over the images to this folder")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_detect)
 
-    p = sub.add_parser("run", help="the whole pipeline on a scene: masks, groups, detections, VASD, answers")
+    p = _sub(sub, "run", "the whole pipeline on a scene: masks, groups, detections, VASD, answers",
+             'gaussdet run output/garden --out out/garden --mask-source sam --checkpoint sam_vit_h_4b8939.pth '
+             '--detector qwen --labels "table;vase" --referring "the pot on the left"')
     _scene_args(p)
-    det_opts(p)
-    p.add_argument("--out", required=True)
-    p.add_argument("--masks")
-    p.add_argument("--mask-source", choices=["sam", "classical", "simulated"])
+    _det_opts(p)
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--masks", help="folder of <view>_s.npy")
+    p.add_argument("--mask-source", choices=["sam", "classical", "simulated"], help="make the masks here")
     p.add_argument("--checkpoint", help="SAM checkpoint (with --mask-source sam)")
-    p.add_argument("--model-type", default="vit_h")
-    p.add_argument("--groups", help="groups.npz or .npy of group ids")
+    p.add_argument("--model-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"], help="SAM model")
+    p.add_argument("--groups", help="groups.npz, .npy of group ids, or a LaGa / OpenGaussian model folder")
     p.add_argument("--detections", help="COCO detections of the labels")
     p.add_argument("--referring-detections", help="COCO detections whose categories are the sentences")
     p.add_argument("--labels", required=True, help='label space "a;b;c"')
     p.add_argument("--queries", help='queries "a;b" (default: every label)')
     p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
-    p.add_argument("--views", help="views for the mask PNGs (default: all)")
+    p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
     p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
-    p.add_argument("--single-level", action="store_true")
+    p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
     p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
     p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
     p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
@@ -438,36 +474,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("query", help="ask a processed OUT folder")
-    p.add_argument("out")
-    p.add_argument("text", nargs="+")
-    p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default 0.5)")
+    p = _sub(sub, "query", "ask a processed OUT folder (labels, referring sentences, new prompts)",
+             'gaussdet query out/garden "vase" "the small pot" --segments --views DSC07956')
+    p.add_argument("out", help="a folder processed by 'gaussdet run'")
+    p.add_argument("text", nargs="+", help="queries")
+    p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default: 0.5)")
     p.add_argument("--segments", action="store_true", help="write segments/<query>.ply")
     p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
     p.set_defaults(func=cmd_query)
 
-    p = sub.add_parser("view", help="browser viewer: type a query, see the Gaussians it selects")
+    p = _sub(sub, "view", "browser viewer: type a query, see the Gaussians it selects", "gaussdet view out/garden")
     p.add_argument("out", help="a folder processed by 'gaussdet run'")
-    p.add_argument("--host", default="127.0.0.1", help="default: loopback only")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (loopback only by default)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--max-splats", type=int, default=1_000_000, help="subsample above this many Gaussians")
     p.set_defaults(func=cmd_view)
 
-    p = sub.add_parser("eval", help="score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol")
+    p = _sub(sub, "eval", "score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol",
+             "gaussdet eval lerf-ovs --pred out/garden/masks --labels lerf_ovs/label/figurines")
     esub = p.add_subparsers(dest="benchmark", required=True)
-    e = esub.add_parser("lerf-ovs", help="binary masks PRED/<frame>/<query>.png vs LeRF-OVS label files")
+    e = esub.add_parser("lerf-ovs", help="binary masks PRED/<frame>/<query>.png vs LeRF-OVS label files",
+                        formatter_class=_Help)
     e.add_argument("--pred", required=True)
     e.add_argument("--labels", required=True, help="folder of frame_*.json (or of scene folders)")
     e.add_argument("--scores", help="score maps SCORES/<frame>/<query>.npy for localization accuracy")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_eval)
-    e = esub.add_parser("ref-lerf", help="binary masks PRED/<frame>/<sentence>.png vs Ref-LeRF annotations")
+    e = esub.add_parser("ref-lerf", help="binary masks PRED/<frame>/<sentence>.png vs Ref-LeRF annotations",
+                        formatter_class=_Help)
     e.add_argument("--pred", required=True)
     e.add_argument("--annotations", required=True, help="scene folder with json/ and gt_mask/")
     e.add_argument("--frames", help="comma-separated frames to score (default: all annotated)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_eval)
-    e = esub.add_parser("scannet", help="per-point class predictions vs a ScanNet labels PLY")
+    e = esub.add_parser("scannet", help="per-point class predictions vs a ScanNet labels PLY", formatter_class=_Help)
     e.add_argument("--pred", required=True, help=".npy int array, classes 1..C in list order, 0 = none")
     e.add_argument("--gt", required=True, help="SCENE_vh_clean_2.labels.ply")
     e.add_argument("--classes", default="19", help="19, 15, 10 or a class-list file")
@@ -475,9 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("demo", help="the whole pipeline on a built-in synthetic scene, with a report")
-    p.add_argument("--out", default="gaussdet-demo", help="output folder (default: ./gaussdet-demo)")
-    p.add_argument("--preset", default="small")
+    p = _sub(sub, "demo", "the whole pipeline on a built-in synthetic scene, with a report", "gaussdet demo")
+    p.add_argument("--out", default="gaussdet-demo", help="output folder")
+    p.add_argument("--preset", default="small", choices=list(PRESETS))
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
     return ap
@@ -485,6 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if hasattr(signal, "SIGXFSZ"):  # a file-size limit: the write fails with EFBIG and is reported
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
         return int(args.func(args) or 0)
     except GaussDetError as e:

@@ -11,15 +11,26 @@ import json
 import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+
+from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
+from gaussdet.contact import contact_sheet
+from gaussdet.errors import GaussDetError
+from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
+from gaussdet.io.scene import open_scene, read_image
+from gaussdet.pipeline import Pipeline, overlay
+from gaussdet.synth.scene import PRESETS, make_scene
+from gaussdet.synth.write import write_scene
+from gaussdet.utils.atomic import save_png, write_json, write_text
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the file backend)
 
 
 def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=None) -> Path:
-    from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
-    from gaussdet.pipeline import Pipeline, RunConfig
-    from gaussdet.synth.scene import make_scene
-    from gaussdet.synth.write import write_scene
-
+    if preset not in PRESETS:
+        raise GaussDetError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
     out = Path(out)
     t0 = time.perf_counter()
     timings = {}
@@ -34,11 +45,11 @@ def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=Non
     gt = json.loads((scene_dir / "gt" / "scene.json").read_text())
     cats = gt["object_categories"]
     sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-    cfg = RunConfig(scene=str(scene_dir), labels=cats, queries=cats, referring=sents, mask_source="simulated",
-                    detector="simulated", views=gt["eval_frames"], seed=seed)
-    pipe = Pipeline(cfg, out / "run")
+    cfg = RunConfig(labels=cats, queries=cats, referring=sents, masks=MaskConfig(source="simulated"),
+                    detector=DetectorConfig(name="simulated"), views=gt["eval_frames"], seed=seed)
+    pipe = Pipeline(open_scene(scene_dir), cfg, out / "run")
     res = pipe.run()
-    timings.update({f"pipeline: {k}": v for k, v in res["timings"].items()})
+    timings.update({f"pipeline: {k}": v for k, v in res.timings.items()})
     t = time.perf_counter()
     table = run_variants(pipe, gt["eval_frames"], out / "ablations", scene_dir / "gt" / "lerf_ovs",
                          scene_dir / "gt" / "ref_lerf", variants or DEFAULT_VARIANTS)
@@ -51,30 +62,22 @@ def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=Non
     return out
 
 
-def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path:
-    from gaussdet.contact import contact_sheet
-    from gaussdet.eval.common import query_filename
-    from gaussdet.io.scene import read_image
-    from gaussdet.utils.atomic import save_png, write_json, write_text
-
+def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, seed) -> Path:
     fig = out / "figures"
     fig.mkdir(parents=True, exist_ok=True)
-    run = out / "run"
     # 1. overlays: the first eval frame, every category query
     frame = gt["eval_frames"][0]
     cam = pipe.scene.camera(frame)
     rgb = pipe.scene.load_image(cam)
-    from gaussdet.pipeline import overlay
-
     tiles, labels = [rgb], ["image"]
-    for q in pipe.cfg.queries:
-        m = read_image(run / "masks" / frame / f"{query_filename(q)}.png")[..., 0] > 127
+    for q in pipe.config.query_texts:
+        m = read_image(pipe.store.mask_path(frame, q))[..., 0] > 127
         tiles.append(overlay(rgb, m))
         labels.append(q)
     save_png(fig / "queries.png", contact_sheet(tiles, labels, thumb_width=240))
     ref_tiles, ref_labels = [], []
     for e in [e for e in gt["referring"] if e["frame"] == frame][:8]:
-        p = run / "masks" / frame / f"{query_filename(e['sentence'])}.png"
+        p = pipe.store.mask_path(frame, e["sentence"])
         if p.is_file():
             ref_tiles.append(overlay(rgb, read_image(p)[..., 0] > 127))
             ref_labels.append(e["sentence"])
@@ -89,7 +92,7 @@ def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path
     md = ["# GaussDet demo report", "",
           f"Synthetic scene `{preset}` (seed {seed}): {len(pipe.scene.gaussians):,} Gaussians, "
           f"{len(gt['objects'])} objects of {len(gt['object_categories'])} categories, {len(pipe.scene.cameras)} views, "
-          f"{len(gt['eval_frames'])} evaluation frames, {len(pipe.cfg.referring)} referring expressions.", "",
+          f"{len(gt['eval_frames'])} evaluation frames, {len(pipe.config.referring)} referring expressions.", "",
           "**The detector and the 2D masks are SIMULATED** from the scene's ground truth (noisy boxes with misses, "
           "false positives and class confusion; SAM-like masks with over- and under-segmentation). These numbers "
           "measure GaussDet's 3D lifting on synthetic data, not a real detector on real scenes.", "",
@@ -111,14 +114,9 @@ def write_report(out: Path, pipe, res, table, timings, gt, preset, seed) -> Path
 
 def vasd_plot(path: Path, res, pipe, n_groups: int = 6) -> None:
     """Bar charts of the VASD of the largest groups (background first)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    lv = "m" if "m" in res["vasd"] else next(iter(res["vasd"]))
-    v = res["vasd"][lv]
-    ids = res["groups"].levels[lv]
+    lv = "m" if "m" in res.vasd else next(iter(res.vasd))
+    v = res.vasd[lv]
+    ids = res.groups.levels[lv]
     sizes = np.bincount(ids[ids >= 0], minlength=v.ensemble.shape[0])
     fg = 1.0 - v.ensemble[:, 0]
     objects = [g for g in np.argsort(-(fg * np.log1p(sizes))) if fg[g] > 0.3][: n_groups - 2]

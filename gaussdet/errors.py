@@ -8,6 +8,7 @@ The command line prints that line and exits with status 2, without a traceback.
 from __future__ import annotations
 
 import os
+import zipfile
 
 
 class GaussDetError(Exception):
@@ -18,3 +19,11 @@ class GaussDetError(Exception):
         full = f"{self.path}: {message}" if self.path is not None else message
         # One line, whatever the underlying library said.
         super().__init__(" ".join(str(full).split()))
+
+
+class ConfigError(GaussDetError, ValueError):
+    """An invalid configuration value (also a ``ValueError`` for Python callers)."""
+
+
+# What reading a damaged or foreign file (.npz, .npy, .json) can raise.
+READ_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)

@@ -11,8 +11,10 @@ Open-YOLO 3D's ``construct_label_maps``; boxes are clipped to the map.
 from __future__ import annotations
 
 import numpy as np
+from PIL import Image, ImageDraw
 
 from gaussdet.io.detections import ImageDetections
+from gaussdet.utils.colors import group_colors
 
 
 def build_label_map(det: ImageDetections, width: int, height: int) -> np.ndarray:
@@ -41,10 +43,6 @@ def build_label_map(det: ImageDetections, width: int, height: int) -> np.ndarray
 
 def label_map_image(lm: np.ndarray, prompts: list[str], image: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:
     """A coloured rendering of a label map (over the image if given), with a legend."""
-    from PIL import Image, ImageDraw
-
-    from gaussdet.grouping.pipeline import group_colors
-
     h, w = lm.shape
     pal = (group_colors(np.arange(max(len(prompts), 1)), seed=7) * 255).astype(np.uint8)
     col = np.zeros((h, w, 3), np.uint8)

@@ -1,397 +1,572 @@
-"""``gaussdet run``: scene -> masks -> groups -> detections -> VASD -> answers.
+"""The pipeline: scene -> masks -> instance groups -> detections -> VASD -> answers.
 
-Every stage writes one artifact under OUT atomically, next to a ``.key`` file holding
-the stage's inputs; a stage whose artifact and key are present and whose inputs have not
-changed is skipped, so an interrupted run resumes from the last finished artifact.
+``Pipeline(scene, config, out)`` is the one centre: one method per stage (each returns
+the object it built; the :class:`~gaussdet.store.RunStore` persists it and reuses it
+while its inputs are unchanged), ``answer(text)`` / ``query(text)`` for any text after
+the run, and ``run()`` for everything. The CLI, the viewer, the demo and the ablations
+use only these public methods.
 
-Layout (a contract)::
-
-    OUT/run.json                      the configuration of the last run
-    OUT/instance_masks/<view>_s.npy   2D masks (when made here)
-    OUT/grouping/groups.npz           instance groups (+ features.npz)
-    OUT/detections/labels.json        COCO detections of the label space
-    OUT/detections/referring.json     COCO detections of the referring sentences
-    OUT/detections/cache/             per-image detector cache
-    OUT/vasd/views_<level>.npz        per-view validity / significance / visibility
-    OUT/vasd/labels_<level>.npz       VASD of the label space
-    OUT/query/knn.npz                 16-NN graph for the bilateral filter
-    OUT/scores/<query>.npy            per-Gaussian score
-    OUT/segments/<query>.ply          the selected Gaussians (opens in any 3DGS viewer)
-    OUT/masks/<view>/<query>.png      binary masks: the selection rendered with the full
-                                      scene (occluders count); a pixel is in the mask when
-                                      selected Gaussians give >= 0.5 of its blending weight
-    OUT/overlays/<query>/<view>.png   mask over the image for the first views
+Every input that can be checked cheaply (detection files, queries, masks and groups
+given, the detector's name and endpoint, images) is checked when the pipeline is built,
+before any heavy stage, so a bad run fails in seconds.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
+from gaussdet.detect import Detector, detect_scene, make_detector
 from gaussdet.errors import GaussDetError
-from gaussdet.eval.common import query_filename
-from gaussdet.io.detections import Detections, read_coco, write_coco
+from gaussdet.grouping.build import build_groups
+from gaussdet.grouping.groups import Groups
+from gaussdet.grouping.importers import load_given_groups
+from gaussdet.io.cameras import Camera
+from gaussdet.io.detections import Detections, read_coco
+from gaussdet.io.gaussians import GaussianModel, write_ply
+from gaussdet.io.scene import Scene, open_scene
+from gaussdet.masks.classical import write_classical_masks
+from gaussdet.masks.sam import write_sam_masks
 from gaussdet.query.knn import NeighborIndex
-from gaussdet.query.score import QueryConfig, QueryResult, score_query
-from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json
-from gaussdet.vasd.stats import VASDConfig, ViewStats, compute_view_stats, load_view_stats, save_view_stats
+from gaussdet.query.score import QueryResult, score_query
+from gaussdet.render.alignment import alignment_check
+from gaussdet.render.view import SceneTensors, render_view, scene_tensors
+from gaussdet.store import RunStore, array_digest, digest
+from gaussdet.synth.detector import SimulatedDetector
+from gaussdet.synth.sources import load_gt, simulated_masks
+from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
 
-MASK_THRESHOLD = 0.5
+MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
+KNN = 16
 
 
 @dataclass
-class RunConfig:
-    scene: str
-    labels: list[str]
-    queries: list[str] = field(default_factory=list)
-    referring: list[str] = field(default_factory=list)
-    images: str | None = None
-    iteration: int | None = None
-    ply: str | None = None
-    dataparser_transforms: str | None = None
-    gsplat_normalize: bool | None = None
-    downscale: int = 1
-    masks: str | None = None
-    mask_source: str | None = None
-    groups: str | None = None
-    grouping: str = "hdbscan"
-    kmeans_k: int = 64
-    single_level: bool = False
-    group_iterations: int = 400
-    mask_side: int = 120
-    assignment: str = "rendered"
-    detector: str | None = None
-    detector_options: dict = field(default_factory=dict)
-    detections: str | None = None
-    referring_detections: str | None = None
-    views: list[str] | None = None
-    vasd: dict = field(default_factory=dict)  # VASDConfig fields
-    query: dict = field(default_factory=dict)  # QueryConfig fields
-    assign: str = "vasd"  # or "bbox" (the GaussDet + bbox baseline)
-    seed: int = 0
+class RunResult:
+    """What :meth:`Pipeline.run` returns."""
 
-    def vasd_config(self) -> VASDConfig:
-        d = dict(self.vasd)
-        if "ks" in d:
-            d["ks"] = tuple(d["ks"])
-        return VASDConfig(**d)
-
-    def query_config(self) -> QueryConfig:
-        return QueryConfig(**self.query)
-
-    def grouping_dir(self, out: str | Path) -> Path:
-        """Where this run's own grouping lives under OUT (one folder per method)."""
-        return Path(out) / ("grouping" if self.grouping == "hdbscan" else f"grouping_{self.grouping}")
+    groups: Groups
+    stats: dict[str, ViewStats]
+    vasd: dict[str, VASD]  # the label space's VASD per level
+    results: dict[str, QueryResult]  # per query and referring sentence
+    timings: dict[str, float]
 
 
-def _key(d) -> str:
-    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+@dataclass
+class Selection:
+    """The Gaussians a text selects.
 
+    gaussians: [N] bool; scores: [N] float32 filtered score in [0, 1];
+    group_scores: level -> [G] the groups' scores before thresholding.
+    """
 
-class Stage:
-    """An artifact plus the key of the inputs it was made from."""
+    text: str
+    gaussians: np.ndarray
+    scores: np.ndarray
+    group_scores: dict
+    pipeline: "Pipeline" = field(repr=False)
 
-    def __init__(self, path: Path, inputs: dict):
-        self.path = Path(path)
-        self.key = _key(inputs)
-        self.keyfile = self.path.with_name(self.path.name + ".key")
+    @property
+    def model(self) -> GaussianModel:
+        """The selected Gaussians as a model of their own."""
+        return self.pipeline.scene.gaussians.subset(self.gaussians)
 
-    def done(self) -> bool:
-        return self.path.exists() and self.keyfile.is_file() and self.keyfile.read_text().strip() == self.key
+    def save_ply(self, path) -> Path:
+        """Write the selected Gaussians as an INRIA PLY (opens in any 3DGS viewer)."""
+        write_ply(path, self.model)
+        return Path(path)
 
-    def mark(self) -> None:
-        from gaussdet.utils.atomic import write_text
-
-        write_text(self.keyfile, self.key + "\n")
+    def render(self, camera: Camera | str, threshold: float = MASK_THRESHOLD) -> np.ndarray:
+        """[H, W] bool mask of the selection in ``camera`` (a Camera or a camera name),
+        rendered with the full scene so occluders count."""
+        cam = self.pipeline.scene.camera(camera) if isinstance(camera, str) else camera
+        sel = torch.as_tensor(self.gaussians.astype(np.float32))[:, None]
+        img = render_view(self.pipeline.scene_tensors, cam, features=sel).colors.numpy()
+        return img[..., 0] >= threshold
 
 
 class Pipeline:
-    def __init__(self, cfg: RunConfig, out: str | Path, progress: bool = True, log=print, record: bool = True):
-        """``record``: write ``OUT/run.json`` (False for ablation variants that share OUT)."""
-        from gaussdet.io.scene import load_scene
+    """GaussDet on one scene.
 
-        self.cfg = cfg
-        self.out = Path(out)
+    Args:
+        scene: a :class:`Scene` (``open_scene(path)``, or built in memory from a
+            :class:`GaussianModel` and cameras).
+        config: the :class:`RunConfig`.
+        out: the OUT folder (or a :class:`RunStore`).
+        groups: instance groups given in memory (a :class:`Groups` or [N] int ids),
+            instead of grouping here.
+        detections / referring_detections: :class:`Detections` given in memory.
+        record: write OUT/run.json (False for variants that share an OUT).
+    """
+
+    def __init__(self, scene: Scene, config: RunConfig, out, *, groups: Groups | np.ndarray | None = None,
+                 detections: Detections | None = None, referring_detections: Detections | None = None,
+                 progress: bool = True, log=print, record: bool = True):
+        self.scene = scene
+        self.config = config.with_scene(scene.source)
+        self.store = out if isinstance(out, RunStore) else RunStore(out, log)
         self.progress = progress
         self.log = log
         self.timings: dict[str, float] = {}
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            probe = self.out / ".write_test"
-            probe.write_text("ok")
-            probe.unlink()
-        except OSError as e:
-            raise GaussDetError(f"output folder is not writable ({e.strerror})", self.out) from None
-        self.scene = load_scene(cfg.scene, iteration=cfg.iteration, images=cfg.images, ply=cfg.ply,
-                                dataparser_transforms=cfg.dataparser_transforms,
-                                gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale)
-        if not self.scene.cameras:
-            raise GaussDetError("the scene has no cameras", cfg.scene)
-        if record and not (self.out / "run.json").is_file():  # once per OUT: warn about misaligned cameras
-            from gaussdet.io.trainers import alignment_check
-
-            for w in alignment_check(self.scene)["warnings"]:
-                self.log(f"warning: {w}")
-        if not cfg.labels:
-            raise GaussDetError("the label space is empty (give --labels \"a;b;c\")")
-        if len(set(cfg.labels)) != len(cfg.labels):
-            raise GaussDetError("--labels has duplicates")
-        self._st = None
-        self.scene_key = {"scene": str(Path(cfg.scene).resolve()), "ply": str(self.scene.ply_path),
-                          "n": len(self.scene.gaussians), "cameras": [c.name for c in self.scene.cameras]}
+        self._tensors: SceneTensors | None = None
+        self._groups = _as_groups(groups, len(scene.gaussians)) if groups is not None else None
+        self._given = {"labels": detections, "referring": referring_detections}
+        self._detector: Detector | None = None
+        self._label_vasd: dict[str, VASD] | None = None
+        self._keys: dict[str, str] = {}
+        self.check()
         if record:
-            write_json(self.out / "run.json", asdict(cfg))
+            if not self.store.has_config():  # once per OUT: warn about misaligned cameras
+                for w in alignment_check(self.scene)["warnings"]:
+                    self.log(f"warning: {w}")
+            dropped = {k: self._given[k].info.get("dropped_on_load") for k in self._given
+                       if self._given[k] is not None and self._given[k].info.get("dropped_on_load")}
+            self.store.save_config(self.config, {"boxes dropped on load": dropped} if dropped else None)
+
+    @classmethod
+    def open(cls, out, scene: Scene | None = None, query_overrides: dict | None = None, **kw) -> "Pipeline":
+        """The pipeline of a processed OUT folder, its scene opened again from run.json
+        (or given), for answering queries. ``query_overrides``: QueryConfig fields."""
+        store = out if isinstance(out, RunStore) else RunStore(out, kw.get("log", print))
+        cfg = store.load_config()
+        if query_overrides:
+            cfg = replace(cfg, query=replace(cfg.query, **query_overrides))
+        if scene is None:
+            if cfg.scene is None:
+                raise GaussDetError("this run's scene was given in memory: pass it (Pipeline.open(out, scene=...))",
+                                    store.out)
+            scene = open_scene(cfg.scene)
+        return cls(scene, cfg, store, record=False, **kw)
 
     @property
-    def st(self):
-        from gaussdet.render.view import scene_tensors
+    def out(self) -> Path:
+        return self.store.out
 
-        if self._st is None:
-            self._st = scene_tensors(self.scene.gaussians)
-        return self._st
+    @property
+    def scene_tensors(self) -> SceneTensors:
+        """The scene's activated parameters as tensors (converted once)."""
+        if self._tensors is None:
+            self._tensors = scene_tensors(self.scene.gaussians)
+        return self._tensors
 
     def _time(self, name, t0):
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
-    # -- stages --------------------------------------------------------------------------
-    def mask_dir(self) -> Path:
-        c = self.cfg
-        if c.masks:
-            return Path(c.masks)
-        src = c.mask_source or "simulated"
-        d = self.out / "instance_masks"
-        st = Stage(d / "done", {"scene": self.scene_key, "source": src, "seed": c.seed})
+    # -- checks before any work -------------------------------------------------------------
+    def check(self) -> None:
+        """Refuse, in seconds, what would otherwise fail after minutes of work."""
+        c, sc = self.config, self.scene
+        if not sc.cameras:
+            raise GaussDetError("the scene has no cameras", sc.root)
+        for v in c.views or ():
+            sc.camera(v)
+        if self._groups is None and not c.grouping.given:
+            if not c.masks.path and not c.masks.source:
+                raise GaussDetError("give --masks DIR, --mask-source sam|classical|simulated, or --groups FILE")
+            if c.masks.path and not Path(c.masks.path).is_dir():
+                raise GaussDetError("mask folder not found", c.masks.path)
+            if not c.masks.path:
+                check_mask_source(sc, c.masks)
+        elif self._groups is None and not Path(c.grouping.given).exists():
+            raise GaussDetError("groups file or folder not found", c.grouping.given)
+        need_detector = []
+        for kind, prompts in (("labels", c.labels), ("referring", c.referring)):
+            if not prompts:
+                continue
+            det = self._given_detections(kind)
+            if det is None:
+                need_detector.append(kind)
+                continue
+            missing = [p for p in prompts if p not in det.prompts]
+            if missing:
+                raise GaussDetError(f"prompt '{missing[0]}' is not a category of the detection file",
+                                    self._given_path(kind))
+            uncovered = [cam.name for cam in sc.cameras if cam.name not in det.images]
+            if uncovered:
+                raise GaussDetError(f"the detection file has no image for view '{uncovered[0]}' "
+                                    f"({len(uncovered)} of {len(sc.cameras)} views missing)", self._given_path(kind))
+        if need_detector:
+            if not c.detector.name:
+                flag = "--detections" if need_detector[0] == "labels" else "--referring-detections"
+                raise GaussDetError(f"no detector configured and no {flag} file given: cannot detect "
+                                    f"{need_detector[0]} prompts")
+            if c.detector.name in ("simulated", "qwen-openai"):  # cheap to build: build now
+                det_obj = self.detector()
+                if isinstance(det_obj, SimulatedDetector):
+                    det_obj.check_prompts([p for k in need_detector for p in (c.labels if k == "labels" else c.referring)])
+            else:
+                sc.check_images()
+
+    def _given_path(self, kind: str) -> str | None:
+        d = self.config.detector
+        return d.detections if kind == "labels" else d.referring_detections
+
+    def _given_detections(self, kind: str) -> Detections | None:
+        """Detections given in memory or as a file (read once)."""
+        if self._given[kind] is None and self._given_path(kind):
+            self._given[kind] = read_coco(self._given_path(kind))
+            dropped = self._given[kind].info.get("dropped_on_load", {})
+            if dropped:
+                self.log(f"warning: {self._given_path(kind)}: dropped {sum(dropped.values())} boxes on load ("
+                         + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")")
+        return self._given[kind]
+
+    # -- content keys -----------------------------------------------------------------------
+    def _key(self, part: str) -> str:
+        """Content fingerprints of the inputs, computed once per pipeline."""
+        if part not in self._keys:
+            sc, fp = self.scene, self.store.fingerprints
+            if part == "gaussians":
+                g = sc.gaussians
+                if sc.source is not None and sc.ply_path is not None:
+                    v = digest([fp.file(sc.ply_path), sc.source.drop_invalid, len(g)])
+                else:
+                    v = array_digest(g.means, g.log_scales, g.quats_raw, g.opacity_logits, g.sh)
+            elif part == "cameras":
+                v = digest([(c.name, c.width, c.height, array_digest(c.viewmat, c.K)) for c in sc.cameras])
+            elif part == "images":
+                v = fp.files(sc.image_path(c) for c in sc.cameras)
+            elif part == "gt":
+                v = fp.folder(Path(sc.root) / "gt") if sc.root is not None else "none"
+            else:
+                raise KeyError(part)
+            self._keys[part] = v
+        return self._keys[part]
+
+    # -- stages -----------------------------------------------------------------------------
+    def masks(self) -> Path:
+        """The folder of 2D instance masks (given, or made here and reused)."""
+        c = self.config
+        if c.masks.path:
+            return Path(c.masks.path)
+        d = self.store.mask_dir
+        src = c.masks.source
+        inputs = {"cameras": self._key("cameras"), "masks": asdict(c.masks), "seed": c.seed,
+                  "from": self._key("gt") if src == "simulated" else self._key("images")}
+        st = self.store.stage("masks", d / "done", inputs)
         if st.done():
             return d
         t = time.perf_counter()
-        if src == "simulated":
-            from gaussdet.synth.sources import simulated_masks
-
-            self.log("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
-            simulated_masks(c.scene, d, seed=c.seed, progress=self.progress)
-        elif src == "classical":
-            from gaussdet.masks.classical import write_classical_masks
-
-            self.scene.check_images()
-            write_classical_masks(self.scene, d, progress=self.progress)
-        elif src == "sam":
-            from gaussdet.masks.sam import write_sam_masks
-
-            self.scene.check_images()
-            write_sam_masks(self.scene, d, **c.detector_options.get("sam", {}), progress=self.progress)
-        else:
-            raise GaussDetError(f"unknown mask source '{src}' (sam, classical or simulated)")
+        write_masks(self.scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
         (d / "done").write_text("ok\n")
-        st.mark()
+        self.store.finish(st)
         self._time("masks", t)
         return d
 
-    def groups(self):
-        from gaussdet.grouping.groups import load_groups
-
-        c = self.cfg
-        if c.groups:
-            from gaussdet.grouping.importers import load_given_groups
-
-            return load_given_groups(c.groups, len(self.scene.gaussians))
-        from gaussdet.grouping.cluster import GroupConfig
-        from gaussdet.grouping.features import FeatureConfig
-        from gaussdet.grouping.pipeline import build_groups
-
-        mdir = self.mask_dir()
-        gdir = c.grouping_dir(self.out)
-        fc = FeatureConfig(iterations=c.group_iterations, single_level=c.single_level, seed=c.seed)
-        st = Stage(gdir / "groups.npz", {"scene": self.scene_key, "masks": str(mdir), "grouping": c.grouping,
-                                         "k": c.kmeans_k, "features": asdict(fc), "side": c.mask_side,
-                                         "assignment": c.assignment})
-        if not st.done():
+    def groups(self) -> Groups:
+        """The instance groups (given, or made here and reused)."""
+        if self._groups is not None:
+            return self._groups
+        c, n = self.config, len(self.scene.gaussians)
+        if c.grouping.given:
+            self._groups = load_given_groups(c.grouping.given, n)
+            return self._groups
+        mdir = self.masks()
+        g = c.grouping
+        masks_key = self.store.fingerprints.folder(mdir, "*.npy")
+        base = {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"), "masks": masks_key}
+        st = self.store.stage("grouping", self.store.groups_path(g.method),
+                              {**base, "grouping": asdict(replace(g, given=None))})
+        groups = self.store.load_groups(g.method, n) if st.done() else None
+        if groups is None:
             t = time.perf_counter()
-            # k-means reuses the HDBSCAN run's features when they exist.
-            if c.grouping != "hdbscan" and (self.out / "grouping" / "features.npz").is_file():
-                gdir.mkdir(parents=True, exist_ok=True)
-                import shutil
-
-                shutil.copy(self.out / "grouping" / "features.npz", gdir / "features.npz")
-            build_groups(self.scene, mdir, gdir, fc, GroupConfig(assignment=c.assignment), c.mask_side,
-                         c.grouping, c.kmeans_k, progress=self.progress)
-            st.mark()
+            fkey = digest({**base, "features": asdict(g.features), "side": g.mask_side})
+            groups, _ = build_groups(self.scene, mdir, g, (self.store.features_path, fkey), progress=self.progress)
+            self.store.save_groups(g.method, groups)
+            self.store.finish(st)
             self._time("grouping", t)
-        return load_groups(gdir / "groups.npz", len(self.scene.gaussians))
+        self._groups = groups
+        return groups
 
-    def detector(self):
-        from gaussdet.detect import make_detector
+    def detector(self) -> Detector | None:
+        """The run's detector, built once (None when the run uses detection files only)."""
+        if self._detector is None and self.config.detector.name:
+            self._detector = build_detector(self.config.detector, self.scene, self.config.seed)
+        return self._detector
 
-        c = self.cfg
-        if not c.detector:
-            return None
-        opts = dict(c.detector_options.get("detector", {}))
-        if c.detector == "simulated":
-            opts.setdefault("scene_dir", c.scene)
-            opts.setdefault("seed", c.seed)
-        return make_detector(c.detector, **opts)
-
-    def detections(self, kind: str, prompts: list[str]) -> Detections:
-        """COCO detections of ``prompts`` (kind: labels | referring)."""
-        c = self.cfg
-        given = c.detections if kind == "labels" else c.referring_detections
-        if given:
-            det = read_coco(given)
-            missing = [p for p in prompts if p not in det.prompts]
-            if missing:
-                raise GaussDetError(f"prompt '{missing[0]}' is not a category of the detection file", given)
-            return det.subset(prompts)
+    def detections(self, kind: str, prompts) -> Detections:
+        """COCO detections of ``prompts`` (kind: labels | referring): given, or detected
+        and reused."""
+        prompts = list(prompts)
+        given = self._given_detections(kind)
+        if given is not None:
+            return given.subset(prompts)
         det_obj = self.detector()
-        if det_obj is None:
-            raise GaussDetError(f"no detector configured and no {'--detections' if kind == 'labels' else '--referring-detections'} "
-                                f"file given: cannot detect {kind} prompts")
-        path = self.out / "detections" / f"{kind}.json"
-        st = Stage(path, {"scene": self.scene_key, "detector": det_obj.name, "config": det_obj.config,
-                          "prompts": prompts})
-        if st.done():
-            return read_coco(path)
-        from gaussdet.detect import detect_scene
+        path = self.store.detections_path(kind)
+        inputs = {"cameras": self._key("cameras"), "detector": det_obj.name, "config": det_obj.config,
+                  "prompts": prompts, "from": self._key("gt") if det_obj.simulated else self._key("images")}
+        st = self.store.stage(f"detections ({kind})", path, inputs)
+        det = self.store.load_detections(path) if st.done() else None
+        if det is None:
+            det = self._detect(det_obj, prompts, kind)
+            self.store.save_detections(path, det)
+            self.store.finish(st)
+        return det
 
+    def _detect(self, det_obj: Detector, prompts: list[str], what: str) -> Detections:
         if det_obj.simulated:
-            self.log(f"detections ({kind}): SIMULATED detector from the synthetic ground truth (not a real model)")
-        t = time.perf_counter()
-        if not det_obj.simulated:
+            self.log(f"detections ({what}): SIMULATED detector from the synthetic ground truth (not a real model)")
+        else:
             self.scene.check_images()
-        det = detect_scene(self.scene, det_obj, prompts, self.out / "detections" / "cache", progress=self.progress)
-        write_coco(path, det)
-        st.mark()
+        if hasattr(det_obj, "time_bound"):
+            n = len(self.scene.cameras) * (len(prompts) if det_obj.per_prompt else 1)
+            self.log(f"detections ({what}): {n} requests, at most {det_obj.request_bound():.0f} s each, "
+                     f"{det_obj.time_bound(n):.0f} s in all")
+        t = time.perf_counter()
+        det = detect_scene(self.scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
+                           batch_size=self.config.detector.batch_size)
+        dropped = det.info.get("dropped", {})
+        if dropped:
+            self.log(f"detections ({what}): dropped {sum(dropped.values())} bad boxes ("
+                     + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")")
         self._time("detection", t)
         return det
 
-    def view_stats(self, groups, vcfg: VASDConfig | None = None, tag: str = "") -> dict[str, ViewStats]:
-        vcfg = vcfg or self.cfg.vasd_config()
+    def _stats_tag(self) -> str:
+        c = self.config
+        return ("_occl" if c.vasd.occlusion_aware else "") + ("" if c.grouping.method == "hdbscan" else f"_{c.grouping.method}")
+
+    def view_stats(self, groups: Groups | None = None) -> dict[str, ViewStats]:
+        """Per level: the valid Gaussians of every group in every view (paper 4.3)."""
+        groups = groups if groups is not None else self.groups()
+        vcfg = self.config.vasd
         out = {}
+        tag = self._stats_tag()
         for lv, ids in groups.levels.items():
-            path = self.out / "vasd" / f"views{tag}_{lv}.npz"
-            st = Stage(path, {"scene": self.scene_key, "groups": _key(ids.tolist()),
-                              "opacity": vcfg.opacity_threshold, "sig": vcfg.significance_threshold,
-                              "occlusion_aware": vcfg.occlusion_aware})
-            if not st.done():
+            st = self.store.stage(f"view statistics ({lv})", self.store.views_path(lv, tag),
+                                  {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"),
+                                   "groups": array_digest(ids), "opacity": vcfg.opacity_threshold,
+                                   "sig": vcfg.significance_threshold, "occlusion_aware": vcfg.occlusion_aware})
+            vs = self.store.load_view_stats(lv, tag) if st.done() else None
+            if vs is None:
                 t = time.perf_counter()
-                vs = compute_view_stats(self.st, self.scene.cameras, ids, lv, vcfg, self.progress)
-                save_view_stats(path, vs)
-                st.mark()
+                vs = compute_view_stats(self.scene_tensors, self.scene.cameras, ids, lv, vcfg, self.progress)
+                self.store.save_view_stats(lv, tag, vs)
+                self.store.finish(st)
                 self._time("vasd_views", t)
-            out[lv] = load_view_stats(path)
+            out[lv] = vs
         return out
 
-    def vasd(self, stats: dict[str, ViewStats], det: Detections, vcfg: VASDConfig | None = None,
-             assign: str | None = None) -> dict[str, VASD]:
-        vcfg = vcfg or self.cfg.vasd_config()
-        assign = assign or self.cfg.assign
+    def vasd(self, stats: dict[str, ViewStats], det: Detections) -> dict[str, VASD]:
+        """VASD of ``det``'s prompts per level (paper 4.4), or the bbox baseline."""
         t = time.perf_counter()
-        res = {lv: (bbox_baseline(s, det) if assign == "bbox" else vasd_from_stats(s, det, vcfg)) for lv, s in stats.items()}
+        if self.config.label_assignment == "bbox":
+            res = {lv: bbox_baseline(s, det) for lv, s in stats.items()}
+        else:
+            res = {lv: vasd_from_stats(s, det, self.config.vasd) for lv, s in stats.items()}
         self._time("vasd_labels", t)
         return res
 
     def neighbor_index(self) -> NeighborIndex:
-        path = self.out / "query" / "knn.npz"
-        st = Stage(path, {"scene": self.scene_key, "k": 16})
-        if not st.done():
+        """The 16-NN graph of the Gaussian centres (for the bilateral filter)."""
+        n = len(self.scene.gaussians)
+        st = self.store.stage("kNN graph", self.store.knn_path, {"gaussians": self._key("gaussians"), "k": KNN})
+        index = self.store.load_knn(n) if st.done() else None
+        if index is None:
             t = time.perf_counter()
-            NeighborIndex.build(self.scene.gaussians.means, 16).save(path)
-            st.mark()
+            index = NeighborIndex.build(self.scene.gaussians.means, KNN)
+            self.store.save_knn(index)
+            self.store.finish(st)
             self._time("knn", t)
-        return NeighborIndex.load(path)
+        return index
 
-    # -- everything ----------------------------------------------------------------------
-    def run(self, write_outputs: bool = True) -> dict:
-        c = self.cfg
+    def label_vasd(self) -> dict[str, VASD]:
+        """The label space's VASD (from this run, from OUT, or computed)."""
+        if self._label_vasd is None:
+            levels = list(self.groups().levels)
+            v = self.store.load_vasd("labels", levels)
+            if v is None or any(x.prompts != list(self.config.labels) for x in v.values()):
+                v = self.vasd(self.view_stats(), self.detections("labels", self.config.labels))
+                self.store.save_vasd("labels", v)
+            self._label_vasd = v
+        return self._label_vasd
+
+    # -- answers ----------------------------------------------------------------------------
+    def score(self, text: str, vasds: dict[str, VASD], col: int, allow_empty: bool = False) -> QueryResult:
+        """Per-Gaussian scores of column ``col`` of ``vasds`` (supplementary B).
+        ``allow_empty``: no supporting group gives an empty answer with a warning."""
+        qcfg = self.config.query
+        dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
+        index = self.neighbor_index() if qcfg.bilateral else None
+        try:
+            return score_query(text, self.groups().levels, dists, col, index, qcfg)
+        except GaussDetError:
+            if not allow_empty:
+                raise
+            self.log(f"warning: no instance group supports '{text}'; its masks are empty")
+            n = len(self.scene.gaussians)
+            return QueryResult(text, np.zeros(n, np.float32), np.zeros(n, bool), {})
+
+    def answer(self, text: str) -> QueryResult:
+        """Any text: a label from the label space, a sentence the run detected, or a new
+        prompt (detected on demand with the run's detector, cached in OUT)."""
+        text = text.strip()
+        if not text:
+            raise GaussDetError("empty query")
+        labels = list(self.config.labels)
+        if text in labels:
+            return self.score(text, self.label_vasd(), 1 + labels.index(text))
+        det = self.prompt_detections(text)
+        return self.score(text, self.vasd(self.view_stats(), det), 1)
+
+    def query(self, text: str) -> Selection:
+        """The Gaussians ``text`` selects (see :class:`Selection`)."""
+        r = self.answer(text)
+        return Selection(r.query, r.selected, r.scores, r.group_scores, self)
+
+    def prompt_detections(self, text: str) -> Detections:
+        """Detections of one prompt outside the label space."""
+        c = self.config
+        if text in c.referring:
+            return self.detections("referring", c.referring).subset([text])
+        for kind in ("labels", "referring"):
+            det = self._given_detections(kind)
+            if det is not None and text in det.prompts:
+                return det.subset([text])
+        if not c.detector.name:
+            raise GaussDetError(f"'{text}' is not in the label space and no detector is configured for this run "
+                                f"(it used detection files); rerun with --detector NAME or add it to --labels")
+        det_obj = self.detector()
+        path = self.store.ondemand_path(digest([asdict(replace(c.detector, api_key=None)), text])[:16])
+        st = self.store.stage(f"detections ('{text}')", path,
+                              {"cameras": self._key("cameras"), "config": det_obj.config, "prompt": text,
+                               "from": self._key("gt") if det_obj.simulated else self._key("images")})
+        det = self.store.load_detections(path) if st.done() else None
+        if det is None:
+            self.log(f"detecting '{text}' with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
+                     f"on {len(self.scene.cameras)} views")
+            det = self._detect(det_obj, [text], f"'{text}'")
+            self.store.save_detections(path, det)
+            self.store.finish(st)
+        return det
+
+    def answer_queries(self, save_vasd: bool = True) -> dict[str, QueryResult]:
+        """Every query and referring sentence of the config."""
+        c = self.config
         groups = self.groups()
         stats = self.view_stats(groups)
-        results: dict[str, QueryResult] = {}
-        index = self.neighbor_index()
-        qcfg = c.query_config()
-        unknown = [q for q in c.queries if q not in c.labels]
-        if unknown:
-            raise GaussDetError(f"query '{unknown[0]}' is not in the label space (--labels); "
-                                f"use 'gaussdet query' for new prompts")
+        self.neighbor_index()
         det = self.detections("labels", c.labels)
         vasds = self.vasd(stats, det)
-        self._save_vasd("labels", vasds)
+        if save_vasd:
+            self.store.save_vasd("labels", vasds)
+        self._label_vasd = vasds
         t = time.perf_counter()
-        for q in c.queries:
-            results[q] = self._score(q, groups, vasds, 1 + c.labels.index(q), index, qcfg)
+        labels = list(c.labels)
+        results = {q: self.score(q, vasds, 1 + labels.index(q), allow_empty=True) for q in c.query_texts}
         if c.referring:
             rdet = self.detections("referring", c.referring)
             for s in c.referring:
-                one = rdet.subset([s])
-                rv = self.vasd(stats, one)
-                results[s] = self._score(s, groups, rv, 1, index, qcfg)
+                results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1, allow_empty=True)
         self._time("queries", t)
+        return results
+
+    def run(self, write_outputs: bool = True) -> RunResult:
+        """All stages, then scores, segments and masks under OUT."""
+        results = self.answer_queries()
         if write_outputs:
             self.write_outputs(results)
-        return {"groups": groups, "stats": stats, "vasd": vasds, "results": results, "timings": self.timings}
+        groups = self.groups()
+        return RunResult(groups, self.view_stats(groups), self._label_vasd, results, self.timings)
 
-    def _score(self, q, groups, vasds, col, index, qcfg) -> QueryResult:
-        dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
-        try:
-            return score_query(q, groups.levels, dists, col, index, qcfg)
-        except GaussDetError:
-            self.log(f"warning: no instance group supports '{q}'; its masks are empty")
-            n = len(self.scene.gaussians)
-            return QueryResult(q, np.zeros(n, np.float32), np.zeros(n, bool), {})
-
-    def _save_vasd(self, name, vasds: dict[str, VASD]) -> None:
-        for lv, v in vasds.items():
-            save_npz(self.out / "vasd" / f"{name}_{lv}.npz", ensemble=v.ensemble, per_k=v.per_k,
-                     ks=np.array(v.ks), prompts=np.array(json.dumps(v.prompts)))
-
-    def write_outputs(self, results: dict[str, QueryResult], views: list[str] | None = None) -> None:
-        from gaussdet.io.gaussians import write_ply
-
+    # -- outputs ----------------------------------------------------------------------------
+    def write_outputs(self, results: dict[str, QueryResult], views: list[str] | None = None,
+                      scores: bool = True, segments: bool = True) -> None:
         t = time.perf_counter()
-        views = views or self.cfg.views or [cam.name for cam in self.scene.cameras]
+        views = views or list(self.config.views or [cam.name for cam in self.scene.cameras])
         for q, r in results.items():
-            fn = query_filename(q)
-            save_npy(self.out / "scores" / f"{fn}.npy", r.scores)
-            write_ply(self.out / "segments" / f"{fn}.ply", self.scene.gaussians.subset(r.selected))
-        render_query_masks(self, results, views, self.out / "masks", overlays=self.out / "overlays")
+            if scores:
+                self.store.save_scores(q, r.scores)
+            if segments:
+                self.store.save_segment(q, self.scene.gaussians.subset(r.selected))
+        self.render_masks(results, views)
         self._time("outputs", t)
 
+    def render_masks(self, results: dict[str, QueryResult], views: list[str], root: Path | None = None,
+                     overlays: bool = True) -> None:
+        """Masks of every query in ``views`` under ``root`` (default OUT/masks): all queries
+        of a view in one render, one channel per query (selected = 1)."""
+        queries = list(results)
+        if not queries:
+            return
+        sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32))
+        for vi, name in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not self.progress)):
+            cam = self.scene.camera(name)
+            img = render_view(self.scene_tensors, cam, features=sel).colors.numpy()
+            rgb = None
+            if overlays and vi < OVERLAY_VIEWS:
+                try:
+                    rgb = self.scene.load_image(cam)
+                except GaussDetError:
+                    rgb = None
+            for qi, q in enumerate(queries):
+                m = img[..., qi] >= MASK_THRESHOLD
+                self.store.save_mask(cam.name, q, m, root)
+                if rgb is not None:
+                    self.store.save_overlay(q, cam.name, overlay(rgb, m))
 
-def render_query_masks(pipe: Pipeline, results: dict[str, QueryResult], views: list[str], out: Path,
-                       overlays: Path | None = None) -> None:
-    """All queries of a view in one render: one channel per query (selected = 1)."""
-    from gaussdet.render.view import render_view
 
-    queries = list(results)
-    if not queries:
-        return
-    sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32))
-    for vi, name in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not pipe.progress)):
-        cam = pipe.scene.camera(name)
-        img = render_view(pipe.st, cam, features=sel).colors.numpy()
-        rgb = None
-        if overlays is not None and vi < OVERLAY_VIEWS:
-            try:
-                rgb = pipe.scene.load_image(cam)
-            except GaussDetError:
-                rgb = None
-        for qi, q in enumerate(queries):
-            m = img[..., qi] >= MASK_THRESHOLD
-            save_png(out / cam.name / f"{query_filename(q)}.png", (m * 255).astype(np.uint8))
-            if rgb is not None:
-                save_png(overlays / query_filename(q) / f"{cam.name}.png", overlay(rgb, m))
+# -- the one place each source is dispatched -------------------------------------------------
+def check_mask_source(scene: Scene, cfg: MaskConfig) -> None:
+    """What a mask source needs, checked before any work."""
+    if cfg.source == "simulated":
+        if scene.root is None:
+            raise GaussDetError("simulated masks need a synthetic scene (made by 'gaussdet synth')")
+        load_gt(scene.root)
+    elif cfg.source == "sam":
+        if not cfg.checkpoint:
+            raise GaussDetError("SAM needs --checkpoint (e.g. sam_vit_h_4b8939.pth from the segment-anything release)")
+        if not Path(cfg.checkpoint).is_file():
+            raise GaussDetError("SAM checkpoint not found", cfg.checkpoint)
+        scene.check_images()
+    elif cfg.source == "classical":
+        scene.check_images()
+
+
+def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress: bool = True, log=print) -> Path:
+    """Make 2D instance masks for every view with ``cfg.source`` into ``out_dir``."""
+    check_mask_source(scene, cfg)
+    if cfg.source == "simulated":
+        log("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
+        return simulated_masks(scene.root, out_dir, seed=seed, progress=progress)
+    if cfg.source == "classical":
+        return write_classical_masks(scene, out_dir, progress=progress)
+    if cfg.source == "sam":
+        return write_sam_masks(scene, out_dir, checkpoint=cfg.checkpoint, model_type=cfg.model_type,
+                               device=cfg.device, progress=progress)
+    raise GaussDetError("no mask source given (sam, classical or simulated)")
+
+
+def build_detector(cfg: DetectorConfig, scene: Scene, seed: int = 0) -> Detector:
+    """The backend of ``cfg`` (the simulated one reads the synthetic scene's ground truth)."""
+    if cfg.name == "simulated":
+        return make_detector("simulated", scene_dir=scene.root, seed=seed)
+    return make_detector(cfg.name, **cfg.options())
+
+
+def _as_groups(groups, n: int) -> Groups:
+    if isinstance(groups, Groups):
+        g = groups
+    else:
+        ids = np.asarray(groups)
+        if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+            raise GaussDetError(f"group ids must be a 1-D integer array, got {ids.dtype} {ids.shape}")
+        g = Groups({"0": ids.astype(np.int32)}, meta={"method": "given in memory"})
+    if g.num_gaussians != n:
+        raise GaussDetError(f"groups cover {g.num_gaussians} Gaussians but the scene has {n}")
+    return g
 
 
 def overlay(rgb: np.ndarray, mask: np.ndarray, color=(255, 40, 40), alpha: float = 0.55) -> np.ndarray:
     """The mask over the image: tinted inside, outlined."""
-    import cv2
-
     out = rgb.astype(np.float32).copy()
     out[mask] = (1 - alpha) * out[mask] + alpha * np.array(color, np.float32)
     edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(bool)

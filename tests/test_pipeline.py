@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gaussdet.cli import main
+from gaussdet.pipeline import Pipeline
 from gaussdet.synth.scene import make_scene
 from gaussdet.synth.write import write_scene
 
@@ -71,7 +73,7 @@ def test_query_command_and_errors(scene, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["unknown_query", "empty_labels", "no_detector", "bad_detections", "unwritable"])
-def test_run_bad_input(scene, tmp_path, case):
+def test_run_bad_input(scene, tmp_path, case, capsys):
     args = run_args(scene, tmp_path / "o")
     if case == "unknown_query":
         args += ["--queries", "purple elephant"]
@@ -87,16 +89,16 @@ def test_run_bad_input(scene, tmp_path, case):
     elif case == "unwritable":
         (tmp_path / "file").write_text("x")
         args[args.index("--out") + 1] = str(tmp_path / "file" / "sub")
-    r = subprocess.run(args, capture_output=True, text=True)
-    assert r.returncode == 2, r.stderr[-1500:]
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("gaussdet: error:") and "Traceback" not in r.stderr
+    t = time.perf_counter()
+    assert main(args[3:]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("gaussdet: error:")
+    assert time.perf_counter() - t < 5  # refused before any heavy stage
 
 
 def test_query_over_a_run_with_imported_laga_groups(scene, tmp_path):
     import torch
 
-    from gaussdet.query.engine import QueryEngine
 
     # A LaGa model folder whose groups are the scene's true instances (one level).
     inst = np.load(scene / "gt" / "gaussians.npz")["instance_ids"]
@@ -109,6 +111,6 @@ def test_query_over_a_run_with_imported_laga_groups(scene, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     gt = json.loads((scene / "gt" / "scene.json").read_text())
     cat = gt["object_categories"][0]
-    res = QueryEngine(out, log=lambda *a: None).answer(cat)
+    res = Pipeline.open(out, log=lambda *a: None, progress=False).answer(cat)
     want = np.isin(inst, [o["instance"] for o in gt["objects"] if o["category"] == cat])
     assert res.selected.sum() > 0 and (res.selected & want).sum() / (res.selected | want).sum() > 0.5

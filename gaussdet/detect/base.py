@@ -1,10 +1,17 @@
-"""The detector interface and registry."""
+"""The detector interface (a leaf: it imports no backend).
+
+A backend subclasses :class:`Detector` and implements ``detect``; ``detect_many`` (many
+images of one prompt group) defaults to a loop and is overridden where a backend can
+batch or keep requests in flight. Both return the boxes dropped while cleaning, by
+reason, next to the detections: nothing is passed back through attributes.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -12,75 +19,81 @@ from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import ImageDetections
 
 
+class Detected(NamedTuple):
+    """One image's detections and the boxes dropped while cleaning them, by reason."""
+
+    detections: ImageDetections
+    dropped: dict[str, int]
+
+
 @dataclass
 class Detector:
     """A detector: ``name``, a ``config`` dict that identifies its behaviour (model,
-    thresholds...) for the cache key, and ``detect``."""
+    thresholds...) for the cache key, and ``detect``.
+
+    ``per_prompt``: cache granularity, one prompt per call (Qwen does one class at a
+    time) or all prompts in one call (class confusion possible)."""
 
     name: str
     config: dict = field(default_factory=dict)
     simulated: bool = False
+    per_prompt: bool = True
 
-    def detect(self, image: np.ndarray, prompts: list[str], image_name: str = "") -> ImageDetections:
+    def detect(self, image: np.ndarray, prompts: list[str], image_name: str = "") -> Detected:
+        """image: [H, W, 3] uint8 RGB; prompts: the classes or sentences."""
         raise NotImplementedError
+
+    def detect_many(self, items: list[tuple[np.ndarray, str]], prompts: list[str]) -> list[Detected]:
+        """items: (image [H, W, 3] uint8, image name) pairs; one result per item."""
+        return [self.detect(img, prompts, name) for img, name in items]
 
     def cache_key(self, prompt: str) -> str:
         blob = json.dumps({"detector": self.name, "config": self.config, "prompt": prompt}, sort_keys=True)
         return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
-    per_prompt: bool = True  # cache granularity: one prompt per call (Qwen does one class at a time)
 
+def clean_boxes(boxes, labels, scores, w: int, h: int) -> Detected:
+    """Drop bad boxes and clip the rest to the image.
 
-def _clean_boxes(boxes, labels, scores, w, h, log: dict) -> ImageDetections:
-    """Drop bad boxes (NaN, negative or zero size, outside the image), clip the rest."""
+    Args:
+        boxes: [K, 4] xyxy pixels; labels: [K] prompt index; scores: [K] or None.
+    Returns:
+        :class:`Detected` with the kept boxes (float32) and the dropped ones counted by
+        reason: ``nan`` (a non-finite coordinate), ``empty`` (zero or negative size),
+        ``outside`` (no overlap with the image).
+    """
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
     lab = np.asarray(labels, np.int64).reshape(-1)
     sc = np.asarray(scores, np.float64).reshape(-1) if scores is not None else np.full(len(b), np.nan)
-    ok = np.isfinite(b).all(1)
-    b = np.where(ok[:, None], b, 0)
-    ok &= (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
-    ok &= (b[:, 2] > 0) & (b[:, 3] > 0) & (b[:, 0] < w) & (b[:, 1] < h)
-    log["dropped_boxes"] = log.get("dropped_boxes", 0) + int((~ok).sum())
-    b = b[ok]
+    finite = np.isfinite(b).all(1)
+    b = np.where(finite[:, None], b, 0)
+    nonempty = finite & (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
+    inside = nonempty & (b[:, 2] > 0) & (b[:, 3] > 0) & (b[:, 0] < w) & (b[:, 1] < h)
+    b = b[inside].copy()
     b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, w)
     b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, h)
     keep = (b[:, 2] - b[:, 0] > 0) & (b[:, 3] - b[:, 1] > 0)
-    log["dropped_boxes"] += int((~keep).sum())
-    return ImageDetections(b[keep].astype(np.float32), lab[ok][keep], sc[ok][keep].astype(np.float32), w, h)
+    dropped = {"nan": int((~finite).sum()), "empty": int((finite & ~nonempty).sum()),
+               "outside": int((nonempty & ~inside).sum() + (~keep).sum())}
+    det = ImageDetections(b[keep].astype(np.float32), lab[inside][keep], sc[inside][keep].astype(np.float32), w, h)
+    return Detected(det, {k: v for k, v in dropped.items() if v})
+
+
+def add_dropped(total: dict[str, int], more: dict[str, int]) -> dict[str, int]:
+    """Sum of two by-reason counts (``total`` updated in place and returned)."""
+    for k, v in more.items():
+        total[k] = total.get(k, 0) + int(v)
+    return total
 
 
 def load_pretrained(title: str, model: str, load):
     """Run ``load()`` (the transformers ``from_pretrained`` calls of one backend) and turn
     a missing package or an unreadable model into one line that names the model."""
     try:
-        import transformers  # noqa: F401
+        import transformers  # noqa: F401  (optional dependency)
     except ImportError:
         raise GaussDetError(f"the {title} detector needs transformers: pip install 'gaussdet[detectors]'") from None
     try:
         return load()
     except (OSError, ValueError) as e:
         raise GaussDetError(f"cannot load {title} from '{model}' ({type(e).__name__}: {e})") from None
-
-
-_REGISTRY = {}
-
-
-def register(name):
-    def deco(fn):
-        _REGISTRY[name] = fn
-        return fn
-    return deco
-
-
-def available_detectors() -> list[str]:
-    from gaussdet.detect import backends  # noqa: F401  (registers)
-
-    return sorted(_REGISTRY)
-
-
-def make_detector(name: str, **kwargs) -> Detector:
-    from gaussdet.detect import backends  # noqa: F401  (registers)
-
-    if name not in _REGISTRY:
-        raise GaussDetError(f"unknown detector '{name}' (available: {', '.join(sorted(_REGISTRY))})")
-    return _REGISTRY[name](**kwargs)

@@ -2,7 +2,10 @@
 
 One JSON file per (detector config, prompt, image) under ``CACHE/<key>/<image>.json``,
 written atomically: an interrupted run recomputes nothing that finished, and the key
-changes when the model, the prompt text or a threshold changes.
+changes when the model, the prompt text or a threshold changes. Cache misses are handed
+to the detector in batches (``Detector.detect_many``), so a backend that keeps requests
+in flight or batches a forward pass gets many images at once; every batch is saved as
+soon as it is done.
 """
 
 from __future__ import annotations
@@ -13,56 +16,76 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from gaussdet.detect.base import Detector
+from gaussdet.detect.base import Detected, Detector, add_dropped
 from gaussdet.io.detections import Detections, ImageDetections
 from gaussdet.utils.atomic import write_json
 
 
-def _load(p: Path) -> ImageDetections | None:
+def _load(p: Path) -> Detected | None:
     try:
         d = json.loads(p.read_text())
-        return ImageDetections(np.asarray(d["boxes"], np.float32).reshape(-1, 4), np.asarray(d["labels"], np.int64),
-                               np.asarray([np.nan if s is None else s for s in d["scores"]], np.float32),
-                               int(d["width"]), int(d["height"]))
-    except (OSError, ValueError, KeyError):
+        det = ImageDetections(np.asarray(d["boxes"], np.float32).reshape(-1, 4), np.asarray(d["labels"], np.int64),
+                              np.asarray([np.nan if s is None else s for s in d["scores"]], np.float32),
+                              int(d["width"]), int(d["height"]))
+        return Detected(det, {str(k): int(v) for k, v in d.get("dropped", {}).items()})
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None  # a damaged cache entry is recomputed
 
 
-def _save(p: Path, d: ImageDetections) -> None:
+def _save(p: Path, r: Detected) -> None:
+    d = r.detections
     write_json(p, {"boxes": d.boxes.tolist(), "labels": d.labels.tolist(),
                    "scores": [None if not np.isfinite(s) else float(s) for s in d.scores],
-                   "width": d.width, "height": d.height}, indent=None)
+                   "width": d.width, "height": d.height, "dropped": r.dropped}, indent=None)
 
 
 def detect_scene(scene, detector: Detector, prompts: list[str], cache_dir: str | Path,
-                 progress: bool = True) -> Detections:
-    """Detections of ``prompts`` on every camera's image (cached)."""
+                 progress: bool = True, batch_size: int | None = None) -> Detections:
+    """Detections of ``prompts`` on every camera's image (cached).
+
+    ``batch_size``: images handed to ``detect_many`` at once (default: the detector's
+    own ``batch_size``, else 1). ``info["dropped"]`` counts the boxes the detector's
+    output lost while cleaning, by reason.
+    """
     cache_dir = Path(cache_dir)
+    batch = max(1, int(batch_size or getattr(detector, "batch_size", 1) or 1))
+    groups = [[p] for p in prompts] if detector.per_prompt else [list(prompts)]
+    results: dict[tuple[int, str], Detected] = {}
+    misses: list[tuple[int, object, Path]] = []
+    for gi, grp in enumerate(groups):
+        key = detector.cache_key("\x1f".join(grp))
+        for cam in scene.cameras:
+            p = cache_dir / key / f"{cam.name}.json"
+            r = _load(p) if p.is_file() else None
+            if r is None:
+                misses.append((gi, cam, p))
+            else:
+                results[gi, cam.name] = r
+    total = len(scene.cameras) * len(groups)
+    with tqdm(total=total, initial=total - len(misses), desc=f"detect ({detector.name})", unit="img x prompt",
+              disable=not progress) as bar:
+        for gi in range(len(groups)):
+            todo = [(cam, p) for g, cam, p in misses if g == gi]
+            for s in range(0, len(todo), batch):
+                chunk = todo[s : s + batch]
+                items = [(scene.load_image(cam), cam.name) for cam, _ in chunk]
+                for (cam, p), r in zip(chunk, detector.detect_many(items, groups[gi])):
+                    _save(p, r)
+                    results[gi, cam.name] = r
+                bar.update(len(chunk))
     out = Detections(list(prompts), {}, {"detector": detector.name, "config": detector.config,
                                           "simulated": detector.simulated})
-    groups = [[p] for p in prompts] if detector.per_prompt else [list(prompts)]
-    total = len(scene.cameras) * len(groups)
-    bar = tqdm(total=total, desc=f"detect ({detector.name})", unit="img x prompt", disable=not progress)
-    log: dict = {}
+    dropped: dict[str, int] = {}
     for cam in scene.cameras:
         parts = []
-        image = None
-        for grp in groups:
-            key = detector.cache_key("\x1f".join(grp))
-            p = cache_dir / key / f"{cam.name}.json"
-            d = _load(p) if p.is_file() else None
-            if d is None:
-                if image is None:
-                    image = scene.load_image(cam)
-                d = detector.detect(image, grp, cam.name)
-                log["dropped_boxes"] = log.get("dropped_boxes", 0) + getattr(detector, "last_dropped", 0)
-                _save(p, d)
+        for gi, grp in enumerate(groups):
+            d, drop = results[gi, cam.name]
+            add_dropped(dropped, drop)
             idx = np.array([prompts.index(g) for g in grp], np.int64)
             parts.append(ImageDetections(d.boxes, idx[d.labels] if len(d) else d.labels, d.scores, d.width, d.height))
-            bar.update(1)
         out.images[cam.name] = ImageDetections(
             np.concatenate([q.boxes for q in parts]).reshape(-1, 4), np.concatenate([q.labels for q in parts]),
             np.concatenate([q.scores for q in parts]), cam.width, cam.height)
-    bar.close()
-    out.info["dropped_boxes"] = log.get("dropped_boxes", 0)
+    out.info["dropped"] = dropped
+    out.info["dropped_boxes"] = sum(dropped.values())
     return out

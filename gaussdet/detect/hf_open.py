@@ -5,33 +5,12 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import torch
+from PIL import Image
 
-from gaussdet.detect.base import Detector, _clean_boxes, load_pretrained
+from gaussdet.boxes import classwise_nms
+from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes, load_pretrained
 from gaussdet.errors import GaussDetError
-
-
-def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
-    """Greedy NMS; returns kept indices sorted by descending score."""
-    from gaussdet.boxes import box_iou
-
-    order = np.argsort(-scores, kind="stable")
-    keep = []
-    while len(order):
-        i = order[0]
-        keep.append(i)
-        if len(order) == 1:
-            break
-        ov = box_iou(boxes[i][None].astype(np.float64), boxes[order[1:]].astype(np.float64))[0]
-        order = order[1:][ov <= iou]
-    return np.asarray(keep, np.int64)
-
-
-def classwise_nms(boxes, labels, scores, iou):
-    keep = []
-    for c in np.unique(labels):
-        idx = np.nonzero(labels == c)[0]
-        keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
-    return np.sort(np.asarray(keep, np.int64))
 
 
 class Owlv2Detector(Detector):
@@ -54,12 +33,8 @@ class Owlv2Detector(Detector):
         self.model, self.processor = model_obj.eval(), processor
         if device:
             self.model.to(device)
-        self.last_dropped = 0
 
     def detect(self, image, prompts, image_name=""):
-        import torch
-        from PIL import Image
-
         h, w = image.shape[:2]
         tok = self.processor.tokenizer
         limit = getattr(tok, "model_max_length", 16) or 16
@@ -77,13 +52,11 @@ class Owlv2Detector(Detector):
         b = res["boxes"].cpu().numpy()
         s = res["scores"].cpu().numpy()
         lab = res["labels"].cpu().numpy()
-        log = {}
-        d = _clean_boxes(b, lab, s, w, h, log)
+        d, dropped = clean_boxes(b, lab, s, w, h)
         if len(d):
             k = classwise_nms(d.boxes, d.labels, d.scores, self.nms_iou)
             d.boxes, d.labels, d.scores = d.boxes[k], d.labels[k], d.scores[k]
-        self.last_dropped = log.get("dropped_boxes", 0)
-        return d
+        return Detected(d, dropped)
 
 
 def _norm(s: str) -> str:
@@ -111,7 +84,6 @@ class GroundingDinoDetector(Detector):
         self.model, self.processor = model_obj.eval(), processor
         if device:
             self.model.to(device)
-        self.last_dropped = 0
 
     def match(self, phrase: str, prompts: list[str]) -> int:
         p = _norm(phrase)
@@ -122,9 +94,6 @@ class GroundingDinoDetector(Detector):
         return hits[0] if len(hits) == 1 else -1
 
     def detect(self, image, prompts, image_name=""):
-        import torch
-        from PIL import Image
-
         h, w = image.shape[:2]
         text = ". ".join(p.lower().strip().rstrip(".") for p in prompts) + "."
         limit = getattr(self.model.config, "max_text_len", 256)
@@ -143,13 +112,13 @@ class GroundingDinoDetector(Detector):
         b = res["boxes"].cpu().numpy().reshape(-1, 4)
         s = res["scores"].cpu().numpy()
         ok = lab >= 0
-        log = {"dropped_boxes": int((~ok).sum())}
-        d = _clean_boxes(b[ok], lab[ok], s[ok], w, h, log)
+        d, dropped = clean_boxes(b[ok], lab[ok], s[ok], w, h)
+        if (~ok).any():
+            add_dropped(dropped, {"unmatched phrase": int((~ok).sum())})
         if len(d):
             k = classwise_nms(d.boxes, d.labels, d.scores, self.nms_iou)
             d.boxes, d.labels, d.scores = d.boxes[k], d.labels[k], d.scores[k]
-        self.last_dropped = log["dropped_boxes"]
-        return d
+        return Detected(d, dropped)
 
 
 class YoloWorldDetector(Detector):
@@ -157,11 +126,10 @@ class YoloWorldDetector(Detector):
     ScanNet. ``set_classes`` needs the CLIP text model (downloaded by ultralytics); a
     ``.pt`` saved after ``set_classes`` runs without it."""
 
-    per_prompt = False
-
     def __init__(self, model: str = "yolov8x-worldv2.pt", threshold: float = 0.08, nms_iou: float = 0.3,
                  device: str | None = None, imgsz: int = 640, model_obj=None, **_):
-        super().__init__("yolo-world", {"model": str(model), "threshold": threshold, "nms_iou": nms_iou, "imgsz": imgsz})
+        super().__init__("yolo-world", {"model": str(model), "threshold": threshold, "nms_iou": nms_iou, "imgsz": imgsz},
+                         per_prompt=False)
         self.threshold, self.nms_iou, self.device, self.imgsz = float(threshold), float(nms_iou), device, imgsz
         if model_obj is None:
             try:
@@ -171,7 +139,6 @@ class YoloWorldDetector(Detector):
             model_obj = YOLOWorld(model)
         self.model = model_obj
         self._classes = None
-        self.last_dropped = 0
 
     def set_classes(self, prompts):
         if self._classes != list(prompts):
@@ -183,8 +150,5 @@ class YoloWorldDetector(Detector):
         self.set_classes(prompts)
         r = self.model.predict(np.ascontiguousarray(image[..., ::-1]), conf=self.threshold, iou=self.nms_iou,
                                imgsz=self.imgsz, device=self.device, verbose=False)[0]
-        log = {}
-        d = _clean_boxes(r.boxes.xyxy.cpu().numpy(), r.boxes.cls.cpu().numpy().astype(np.int64),
-                         r.boxes.conf.cpu().numpy(), w, h, log)
-        self.last_dropped = log.get("dropped_boxes", 0)
-        return d
+        return clean_boxes(r.boxes.xyxy.cpu().numpy(), r.boxes.cls.cpu().numpy().astype(np.int64),
+                           r.boxes.conf.cpu().numpy(), w, h)

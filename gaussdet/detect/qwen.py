@@ -7,16 +7,25 @@ y scales taken from the processor's ``image_grid_thw`` (grid in 14-px patches).
 
 from __future__ import annotations
 
+import base64
+import io
 import json
 import math
 import re
+import threading
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
 import zlib
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
 import numpy as np
+import torch
+from PIL import Image
 
-from gaussdet.detect.base import Detector, _clean_boxes, load_pretrained
+from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes, load_pretrained
 from gaussdet.errors import GaussDetError
-from gaussdet.io.detections import ImageDetections
 
 # Supplementary B, verbatim.
 PROMPT = ("Detect the objects corresponding to the following description if present: '{target_str}'. "
@@ -99,9 +108,9 @@ def shuffled(prompts: list[str], image_name: str, seed: int) -> list[int]:
     return rng.permutation(len(prompts)).tolist()
 
 
-def detections_from_replies(replies, orig_hw: tuple[int, int]):
+def detections_from_replies(replies, orig_hw: tuple[int, int]) -> Detected:
     """(prompt index, reply text, model input [h, w]) per prompt of one image -> its
-    detections in original pixels and the number of boxes dropped as unreadable or bad."""
+    detections in original pixels and the boxes dropped (unreadable or bad), by reason."""
     h, w = orig_hw
     boxes, labels, bad = [], [], 0
     for i, reply, input_hw in replies:
@@ -110,9 +119,8 @@ def detections_from_replies(replies, orig_hw: tuple[int, int]):
         for b in map_boxes(bx, input_hw, (h, w)):
             boxes.append(b)
             labels.append(i)
-    log = {"dropped_boxes": bad}
-    d = _clean_boxes(boxes, labels, None, w, h, log)
-    return d, log["dropped_boxes"]
+    d, dropped = clean_boxes(boxes, labels, None, w, h)
+    return Detected(d, add_dropped(dropped, {"unreadable": bad}) if bad else dropped)
 
 
 class QwenDetector(Detector):
@@ -126,7 +134,6 @@ class QwenDetector(Detector):
         self.max_new_tokens, self.seed = max_new_tokens, seed
         if model_obj is None:
             def load():
-                import torch
                 from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
 
                 kw = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v}
@@ -136,12 +143,8 @@ class QwenDetector(Detector):
 
             model_obj, processor = load_pretrained("Qwen2.5-VL", model, load)
         self.model, self.processor = model_obj.eval(), processor
-        self.last_dropped = 0
 
     def generate(self, image: np.ndarray, target: str) -> tuple[str, tuple[int, int]]:
-        import torch
-        from PIL import Image
-
         pil = Image.fromarray(image)
         messages = [{"role": "user", "content": [{"type": "image", "image": pil},
                                                  {"type": "text", "text": qwen_prompt(target)}]}]
@@ -158,8 +161,14 @@ class QwenDetector(Detector):
         for i in shuffled(prompts, image_name, self.seed):
             reply, input_hw = self.generate(image, prompts[i])
             replies.append((i, reply, input_hw))
-        d, self.last_dropped = detections_from_replies(replies, image.shape[:2])
-        return d
+        return detections_from_replies(replies, image.shape[:2])
+
+
+RETRYABLE_HTTP = {429} | set(range(500, 600))
+
+
+class _Cancelled(GaussDetError):
+    """A request not sent because another one failed for good."""
 
 
 class QwenOpenAIDetector(Detector):
@@ -167,15 +176,25 @@ class QwenOpenAIDetector(Detector):
 
     The server resizes like the HF processor; the client reproduces ``smart_resize``
     with the server's ``min_pixels``/``max_pixels`` (defaults of the Qwen2.5-VL
-    processor) to map boxes back. Requests: bounded concurrency, retries with
-    exponential backoff, a timeout per request.
+    processor) to map boxes back. Requests: ``concurrency`` in flight, ``timeout``
+    seconds each, ``retries`` more tries with exponential backoff (0.5 s, 1 s, ...) on
+    retryable errors only (connection errors, timeouts, HTTP 429 and 5xx). An invalid
+    URL, another HTTP error or a reply that is not a chat completion fails at once, and
+    the first failure cancels the requests not yet sent: :meth:`time_bound` holds.
     """
 
     def __init__(self, endpoint: str | None = None, model: str = "Qwen/Qwen2.5-VL-7B-Instruct", api_key: str | None = None,
-                 concurrency: int = 8, retries: int = 4, timeout: float = 120.0, max_new_tokens: int = 512,
+                 concurrency: int = 8, retries: int = 2, timeout: float = 60.0, max_new_tokens: int = 512,
                  seed: int = 0, min_pixels: int = 3136, max_pixels: int = 12845056, **_):
         if not endpoint:
             raise GaussDetError("qwen-openai needs --endpoint (e.g. http://localhost:8000/v1)")
+        url = urllib.parse.urlparse(endpoint)
+        if url.scheme not in ("http", "https") or not url.netloc:
+            raise GaussDetError("not an http(s) URL (e.g. http://localhost:8000/v1)", endpoint)
+        if timeout is None or not timeout > 0:
+            raise GaussDetError(f"--timeout must be > 0 seconds, got {timeout}")
+        if retries is None or int(retries) < 0:
+            raise GaussDetError(f"--retries must be >= 0, got {retries}")
         super().__init__("qwen-openai", {"endpoint": endpoint, "model": model, "max_new_tokens": max_new_tokens,
                                          "seed": seed, "min_pixels": min_pixels, "max_pixels": max_pixels})
         self.endpoint = endpoint.rstrip("/")
@@ -185,13 +204,25 @@ class QwenOpenAIDetector(Detector):
         self.concurrency, self.retries, self.timeout = max(1, int(concurrency)), int(retries), float(timeout)
         self.max_new_tokens, self.seed = max_new_tokens, seed
         self.min_pixels, self.max_pixels = min_pixels, max_pixels
-        self.last_dropped = 0
+        self._failed = threading.Event()
+        self.batch_size = 4 * self.concurrency  # images per detect_many call: keeps the pool full
+
+    def request_bound(self) -> float:
+        """Seconds one request can take at most: every try times out, with the backoffs."""
+        return (self.retries + 1) * self.timeout + sum(0.5 * 2 ** a for a in range(self.retries))
+
+    def time_bound(self, n_requests: int) -> float:
+        """Wall-clock bound for ``n_requests`` at this concurrency."""
+        return math.ceil(n_requests / self.concurrency) * self.request_bound()
 
     def _request(self, image_b64: str, target: str) -> str:
-        import time
-        import urllib.error
-        import urllib.request
+        try:
+            return self._request_once(image_b64, target)
+        except GaussDetError:
+            self._failed.set()  # in the worker itself: no later request of this batch starts
+            raise
 
+    def _request_once(self, image_b64: str, target: str) -> str:
         body = json.dumps({"model": self.model_name, "temperature": 0.0, "max_tokens": self.max_new_tokens,
                            "messages": [{"role": "user", "content": [
                                {"type": "image_url", "image_url": {"url": f"data:image/png;base64,{image_b64}"}},
@@ -201,32 +232,32 @@ class QwenOpenAIDetector(Detector):
             headers["Authorization"] = f"Bearer {self.api_key}"
         delay = 0.5
         for attempt in range(self.retries + 1):
+            if self._failed.is_set():  # another request failed for good: stop early
+                raise _Cancelled("cancelled after another request failed", self.endpoint)
             try:
                 req = urllib.request.Request(self.endpoint, data=body, headers=headers, method="POST")
                 with urllib.request.urlopen(req, timeout=self.timeout) as r:
-                    return json.loads(r.read())["choices"][0]["message"]["content"] or ""
+                    raw = r.read()
             except urllib.error.HTTPError as e:
-                if e.code < 500 and e.code != 429:
+                if e.code not in RETRYABLE_HTTP:
                     raise GaussDetError(f"server refused the request (HTTP {e.code}: {e.reason})", self.endpoint) from None
                 err = f"HTTP {e.code}"
-            except (urllib.error.URLError, TimeoutError, ConnectionError, OSError, KeyError, ValueError) as e:
-                err = f"{type(e).__name__}: {e}"
+            except ValueError as e:  # a URL urllib cannot use: retrying cannot help
+                raise GaussDetError(f"invalid endpoint URL ({e})", self.endpoint) from None
+            except (urllib.error.URLError, TimeoutError, ConnectionError, OSError) as e:
+                err = f"{type(e).__name__}: {getattr(e, 'reason', e)}"
+            else:
+                return chat_content(raw, self.endpoint)
             if attempt < self.retries:
                 time.sleep(delay)
                 delay *= 2
-        raise GaussDetError(f"no answer after {self.retries + 1} tries ({err})", self.endpoint)
+        raise GaussDetError(f"no answer after {self.retries + 1} tries of {self.timeout:g} s ({err})", self.endpoint)
 
     def detect(self, image, prompts, image_name=""):
         return self.detect_many([(image, image_name)], prompts)[0]
 
-    def detect_many(self, items: list[tuple[np.ndarray, str]], prompts: list[str]) -> list[ImageDetections]:
+    def detect_many(self, items: list[tuple[np.ndarray, str]], prompts: list[str]) -> list[Detected]:
         """Many images at once: all (image, prompt) requests in flight, ``concurrency`` at a time."""
-        import base64
-        import io
-        from concurrent.futures import ThreadPoolExecutor
-
-        from PIL import Image
-
         jobs = []
         for k, (img, name) in enumerate(items):
             buf = io.BytesIO()
@@ -234,15 +265,43 @@ class QwenOpenAIDetector(Detector):
             b64 = base64.b64encode(buf.getvalue()).decode()
             for i in shuffled(prompts, name, self.seed):
                 jobs.append((k, i, b64))
-        with ThreadPoolExecutor(self.concurrency) as ex:
-            replies = list(ex.map(lambda j: self._request(j[2], prompts[j[1]]), jobs))
+        self._failed.clear()
+        ex = ThreadPoolExecutor(self.concurrency)
+        try:
+            futures = [ex.submit(self._request, b64, prompts[i]) for _, i, b64 in jobs]
+            wait(futures, return_when=FIRST_EXCEPTION)
+            if any(f.done() and not f.cancelled() and f.exception() for f in futures):
+                self._failed.set()
+                for f in futures:
+                    f.cancel()
+                wait(futures)
+                errors = [f.exception() for f in futures if not f.cancelled() and f.exception()]
+                raise next((e for e in errors if not isinstance(e, _Cancelled)), errors[0])
+            replies = [f.result() for f in futures]
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
         out = []
-        self.last_dropped = 0
         for k, (img, _) in enumerate(items):
             h, w = img.shape[:2]
             input_hw = smart_resize(h, w, 28, self.min_pixels, self.max_pixels)
-            d, dropped = detections_from_replies(
-                [(i, rep, input_hw) for (kk, i, _), rep in zip(jobs, replies) if kk == k], (h, w))
-            out.append(d)
-            self.last_dropped += dropped
+            out.append(detections_from_replies(
+                [(i, rep, input_hw) for (kk, i, _), rep in zip(jobs, replies) if kk == k], (h, w)))
         return out
+
+
+def chat_content(raw: bytes, endpoint: str) -> str:
+    """The text of an OpenAI chat-completion reply; one line naming what is wrong otherwise."""
+    try:
+        reply = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        raise GaussDetError("the server's reply is not JSON", endpoint) from None
+    choices = reply.get("choices") if isinstance(reply, dict) else None
+    if not isinstance(choices, list) or not choices:
+        raise GaussDetError("the server's reply has no 'choices' (not a chat completion)", endpoint)
+    msg = choices[0].get("message") if isinstance(choices[0], dict) else None
+    content = msg.get("content") if isinstance(msg, dict) else None
+    if content is None:
+        return ""
+    if not isinstance(content, str):
+        raise GaussDetError(f"the server's reply content is a {type(content).__name__}, not text", endpoint)
+    return content

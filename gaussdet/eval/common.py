@@ -1,28 +1,13 @@
-"""Shared evaluation helpers: prediction file names and robust mask reading."""
+"""Shared evaluation helpers: robust mask reading (file names: :mod:`gaussdet.utils.names`)."""
 
 from __future__ import annotations
 
-import hashlib
-import re
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
-_UNSAFE = re.compile(r"[/\\\x00-\x1f:*?\"<>|]")
-
-
-def query_filename(query: str, max_len: int = 120) -> str:
-    """The file stem used for a query or sentence: ``PRED/<frame>/<stem>.png``.
-
-    The text itself, with path separators and characters that are illegal on common
-    file systems replaced by ``_``; long sentences are cut and get a short hash so two
-    long sentences never collide.
-    """
-    stem = _UNSAFE.sub("_", query.strip())
-    if len(stem) > max_len:
-        h = hashlib.sha1(query.encode("utf-8")).hexdigest()[:8]
-        stem = f"{stem[: max_len - 9]}-{h}"
-    return stem or "_"
+from gaussdet.utils.names import query_filename  # noqa: F401  (re-exported for evaluators)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -38,7 +23,6 @@ def read_pred_mask(path: Path, shape: tuple[int, int], problems: list[str]) -> n
     (non-binary) image is binarised at 128 (at > 0 for images whose maximum is 1) and
     listed as a warning.
     """
-    from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
         problems.append(f"{path}: missing (IoU 0)")

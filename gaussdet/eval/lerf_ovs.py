@@ -20,6 +20,7 @@ import json
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from gaussdet.errors import GaussDetError
@@ -28,7 +29,6 @@ from gaussdet.eval.common import iou, query_filename, read_pred_mask
 
 def load_lerf_labels(label_dir: str | os.PathLike) -> dict[str, dict]:
     """{frame: {"shape": (h, w), "masks": {category: bool [h, w]}, "boxes": {category: [k, 4]}}}"""
-    import cv2
 
     label_dir = Path(label_dir)
     files = sorted(label_dir.glob("frame_*.json")) or sorted(label_dir.glob("*.json"))

@@ -17,6 +17,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from gaussdet.errors import GaussDetError
 from gaussdet.eval.common import iou, query_filename, read_pred_mask
@@ -24,7 +25,6 @@ from gaussdet.eval.common import iou, query_filename, read_pred_mask
 
 def load_ref_annotations(scene_dir: str | os.PathLike, frames: list[str] | None = None) -> list[dict]:
     """[{frame, category, sentence, mask (bool [h, w])}] in file order."""
-    from PIL import Image
 
     scene_dir = Path(scene_dir)
     jdir = scene_dir / "json"

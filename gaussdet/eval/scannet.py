@@ -14,8 +14,10 @@ import os
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData
 
 from gaussdet.errors import GaussDetError
+from gaussdet.io.gaussians import read_ply
 
 # (NYU40 id, query text) in OpenGaussian's order; id 28's text is "showercurtain" (nyu40_dict).
 SCANNET19 = [(1, "wall"), (2, "floor"), (3, "cabinet"), (4, "bed"), (5, "chair"), (6, "sofa"), (7, "table"),
@@ -42,8 +44,6 @@ def class_list(spec: str) -> tuple[list[str], dict[int, int] | None]:
 
 
 def read_labels_ply(path: str | os.PathLike) -> np.ndarray:
-    from plyfile import PlyData
-
     path = Path(path)
     try:
         v = PlyData.read(str(path))["vertex"]
@@ -71,7 +71,6 @@ def evaluate_scannet(pred: str | os.PathLike, gt: str | os.PathLike, classes: st
     if p.shape[0] != g.shape[0]:
         raise GaussDetError(f"{p.shape[0]} predictions but the ground truth has {g.shape[0]} points", pred)
     if opacity_from is not None:
-        from gaussdet.io.gaussians import read_ply
 
         op = read_ply(opacity_from).opacities
         if len(op) != len(g):

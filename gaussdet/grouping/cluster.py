@@ -7,14 +7,15 @@ for s/m/l, otherwise defaults: min_samples = min_cluster_size, 'eom'); a cluster
 is the normalised mean of its members; every Gaussian takes the centre of highest
 cosine (hard argmax).
 
-Which Gaussian feature meets the centres (``assignment``): ``"feature"`` is LaGa's, the
+Which Gaussian feature meets the centres (``group_assignment``): ``"feature"`` is LaGa's, the
 Gaussian's own (segment-normalised prefix) feature. Training only constrains weighted
 *sums* of features, so a single Gaussian's feature can be far from what its pixels show;
 ``"rendered"`` (our default) uses the Gaussian's back-projected feature, the
 blending-weighted mean over all views of the normalised rendered features of the pixels
 it contributes to. On the synthetic small scene (300 iterations) the object-level
-best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both). We use scikit-learn's HDBSCAN: same algorithm and parameters as
-the ``hdbscan`` package LaGa pins, no extra compiled dependency.
+best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both). HDBSCAN comes from the ``hdbscan`` package, the implementation LaGa pins, and only from it:
+scikit-learn 1.9's HDBSCAN crashed (TypeError in its epsilon search) on the cluttered
+scenes' prototypes, and results must not depend on what else is installed.
 
 k-means (OpenGaussian-style): k-means on [normalised level feature, w * normalised xyz].
 """
@@ -23,11 +24,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import hdbscan
 import numpy as np
 import torch
+from sklearn.cluster import KMeans
 from tqdm import tqdm
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.grouping.features import LEVEL_PREFIX, level_feature, segment_normalize
 from gaussdet.grouping.groups import Groups
 
@@ -35,16 +38,16 @@ EPSILON = {"s": 0.1, "m": 0.2, "l": 0.3, "default": 0.1}
 
 
 @dataclass(frozen=True)
-class GroupConfig:
+class ClusterConfig:
     min_cluster_size: int = 5
     epsilon: tuple[tuple[str, float], ...] = tuple(EPSILON.items())
-    assignment: str = "rendered"  # or "feature" (LaGa)
+    group_assignment: str = "rendered"  # or "feature" (LaGa)
 
     def __post_init__(self):
-        if self.assignment not in ("rendered", "feature"):
-            raise ValueError("assignment must be 'rendered' or 'feature'")
+        if self.group_assignment not in ("rendered", "feature"):
+            raise ConfigError(f"group_assignment must be 'rendered' or 'feature', got '{self.group_assignment}'")
         if self.min_cluster_size < 2:
-            raise ValueError("min_cluster_size must be >= 2")
+            raise ConfigError(f"min_cluster_size must be >= 2, got {self.min_cluster_size}")
 
 
 def mask_prototypes(features: torch.Tensor, weights, targets, level: str, single_level: bool):
@@ -83,20 +86,14 @@ def backprojected_feature(features: torch.Tensor, weights, level: str, single_le
 
 
 def hdbscan_labels(X: np.ndarray, min_cluster_size: int, epsilon: float) -> np.ndarray:
-    try:
-        import hdbscan
-
-        return hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, cluster_selection_epsilon=epsilon).fit_predict(X)
-    except ImportError:
-        from sklearn.cluster import HDBSCAN
-
-        return HDBSCAN(min_cluster_size=min_cluster_size, cluster_selection_epsilon=epsilon, copy=True).fit_predict(X)
+    """[M, d] prototypes -> [M] cluster labels (-1 = noise), with the ``hdbscan`` package."""
+    return hdbscan.HDBSCAN(min_cluster_size=min_cluster_size, cluster_selection_epsilon=epsilon).fit_predict(X)
 
 
 def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str], single_level: bool,
-                    cfg: GroupConfig = GroupConfig(), progress: bool = True) -> Groups:
+                    cfg: ClusterConfig = ClusterConfig(), progress: bool = True) -> Groups:
     eps = dict(cfg.epsilon)
-    out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.assignment, "min_cluster_size": cfg.min_cluster_size,
+    out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.group_assignment, "min_cluster_size": cfg.min_cluster_size,
                            "epsilon": {lv: eps[lv] for lv in levels}, "single_level": single_level})
     out.features = features.numpy().astype(np.float32)
     for lv in tqdm(levels, desc="grouping: HDBSCAN", unit="level", disable=not progress):
@@ -110,7 +107,7 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
             raise GaussDetError(f"level '{lv}': HDBSCAN found no clusters among {len(protos)} masks")
         centers = np.stack([protos[labels == i].mean(0) for i in range(k)])
         centers /= np.linalg.norm(centers, axis=1, keepdims=True).clip(1e-12)
-        if cfg.assignment == "rendered":
+        if cfg.group_assignment == "rendered":
             gf = backprojected_feature(features, weights, lv, single_level).numpy()
         else:
             gf = level_feature(features, lv, single_level).numpy()
@@ -124,7 +121,6 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
 def kmeans_groups(features: np.ndarray, means: np.ndarray, k: int, pos_weight: float = 0.5, level: str = "m",
                   single_level: bool = False, seed: int = 0) -> Groups:
     """OpenGaussian-style grouping: k-means on [level feature, pos_weight * xyz / scene extent]."""
-    from sklearn.cluster import KMeans
 
     if k < 1:
         raise GaussDetError("k-means needs k >= 1")

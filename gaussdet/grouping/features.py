@@ -15,15 +15,16 @@ feature-norm regulariser (1 - mean ||F||)^2 (per level, divided by sqrt(#segment
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.render.rasterize import pixel_weights
+from gaussdet.render.view import camera_tensors
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 
@@ -43,9 +44,9 @@ class FeatureConfig:
 
     def __post_init__(self):
         if self.iterations < 1:
-            raise ValueError("iterations must be >= 1")
+            raise ConfigError(f"iterations must be >= 1, got {self.iterations}")
         if self.lr <= 0:
-            raise ValueError("lr must be > 0")
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
 
 
 def segment_normalize(f: torch.Tensor, single_level: bool) -> torch.Tensor:
@@ -97,8 +98,6 @@ class _SparseRender(torch.autograd.Function):
 
 def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -> list[ViewWeights]:
     """Sparse blending weights of each (mask-resolution) camera."""
-    from gaussdet.render.rasterize import pixel_weights
-    from gaussdet.render.view import camera_tensors
 
     out = []
     for cam in tqdm(cameras, desc="grouping: view weights", unit="view", disable=not progress):

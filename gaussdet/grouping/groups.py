@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import READ_ERRORS, GaussDetError
+from gaussdet.utils.atomic import save_npz
 
 
 @dataclass
@@ -38,8 +39,6 @@ class Groups:
 
 
 def save_groups(path: str | os.PathLike, groups: Groups) -> None:
-    from gaussdet.utils.atomic import save_npz
-
     arrays = {f"level_{k}": v.astype(np.int32) for k, v in groups.levels.items()}
     arrays.update({f"centers_{k}": v.astype(np.float32) for k, v in groups.centers.items()})
     arrays.update({f"masks_{k}": v.astype(np.int32) for k, v in groups.mask_to_cluster.items()})
@@ -56,7 +55,7 @@ def load_groups(path: str | os.PathLike, num_gaussians: int | None = None) -> Gr
     if path.suffix == ".npy":  # a plain array of group ids
         try:
             ids = np.load(path)
-        except (OSError, ValueError) as e:
+        except READ_ERRORS as e:
             raise GaussDetError(f"unreadable group ids ({e})", path) from None
         if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
             raise GaussDetError(f"group ids must be a 1-D integer array, got {ids.dtype} {ids.shape}", path)
@@ -69,7 +68,7 @@ def load_groups(path: str | os.PathLike, num_gaussians: int | None = None) -> Gr
             masks = {k[6:]: z[k] for k in z.files if k.startswith("masks_")}
             feats = z["features"] if "features" in z.files else None
             meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-        except (OSError, ValueError, KeyError) as e:
+        except READ_ERRORS as e:
             raise GaussDetError(f"not a groups.npz file ({e})", path) from None
         if not levels:
             raise GaussDetError("groups file has no level_* arrays", path)

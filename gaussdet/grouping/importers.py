@@ -14,6 +14,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
+from plyfile import PlyData
 
 from gaussdet.errors import GaussDetError
 from gaussdet.grouping.groups import Groups, load_groups
@@ -37,9 +39,6 @@ def _find(folder: Path, name: str) -> Path:
 
 
 def import_laga(folder: str | Path, num_gaussians: int | None = None) -> Groups:
-    import torch
-
-
     folder = Path(folder)
     scores_p = _find(folder, "multi_lvl_seg_scores.pth")
     try:
@@ -62,7 +61,6 @@ def import_laga(folder: str | Path, num_gaussians: int | None = None) -> Groups:
 
 def read_ply_features(path: Path) -> np.ndarray:
     """LaGa's ``f_0 .. f_31`` (its own PLY names, not 3DGS's ``f_dc``/``f_rest``)."""
-    from plyfile import PlyData
 
     v = PlyData.read(str(path))["vertex"].data
     names = sorted((p for p in v.dtype.names if p.startswith("f_") and p[2:].isdigit()), key=lambda s: int(s[2:]))

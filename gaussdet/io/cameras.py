@@ -17,8 +17,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
 from gaussdet.errors import GaussDetError
+from gaussdet.utils.atomic import write_json
 
 # COLMAP models whose undistorted part is a pinhole; distortion is recorded, not applied.
 _COLMAP_PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"}
@@ -98,8 +100,42 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------
 def load_cameras(path: str | os.PathLike) -> list[Camera]:
-    """Read cameras from ``cameras.json``, ``transforms*.json`` or a COLMAP model folder."""
-    path = Path(path)
+    """Read cameras from ``cameras.json``, ``transforms*.json`` or a COLMAP model folder,
+    and check their values (:func:`check_cameras`)."""
+    cams = _read_cameras(Path(path))
+    check_cameras(cams, path)
+    return cams
+
+
+ROTATION_TOL = 1e-3  # max |R R^T - I|: JSON files round, real rotations stay far inside
+
+
+def check_cameras(cams: list[Camera], path) -> None:
+    """Refuse, naming the camera, values that would silently break everything later:
+    non-finite poses or intrinsics, a rotation that is not orthonormal (beyond
+    ``ROTATION_TOL``) or is a reflection, focal lengths <= 0, image sizes < 1."""
+    for c in cams:
+        def bad(what):
+            raise GaussDetError(f"camera '{c.name}': {what}", path)
+
+        if not (isinstance(c.width, (int, np.integer)) and isinstance(c.height, (int, np.integer))) \
+                or c.width < 1 or c.height < 1:
+            bad(f"image size {c.width}x{c.height} (width and height must be >= 1)")
+        if not np.isfinite(c.viewmat).all():
+            bad("position or rotation is NaN or Inf")
+        if not np.isfinite(c.K).all():
+            bad("intrinsics are NaN or Inf")
+        if not (c.K[0, 0] > 0 and c.K[1, 1] > 0):
+            bad(f"focal length fx={c.K[0, 0]:g}, fy={c.K[1, 1]:g} (must be > 0)")
+        R = c.viewmat[:3, :3]
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+        if err > ROTATION_TOL:
+            bad(f"rotation is not orthonormal (|R R^T - I| = {err:.2g})")
+        if np.linalg.det(R) < 0:
+            bad("rotation is a reflection (determinant -1)")
+
+
+def _read_cameras(path: Path) -> list[Camera]:
     if path.is_dir():
         for sub in (path, path / "sparse" / "0", path / "sparse"):
             if (sub / "cameras.bin").is_file() or (sub / "cameras.txt").is_file():
@@ -145,14 +181,11 @@ def read_inria_cameras(path: Path, data: list | None = None) -> list[Camera]:
 
 
 def write_inria_cameras(path: str | os.PathLike, cams: list[Camera]) -> None:
-    from gaussdet.utils.atomic import write_json
-
     write_json(path, [c.to_inria_json(i) for i, c in enumerate(cams)], indent=None)
 
 
 def read_colmap(folder: str | os.PathLike) -> list[Camera]:
     """COLMAP sparse model (``.bin`` or ``.txt``) through pycolmap, sorted by image name."""
-    import pycolmap
 
     folder = Path(folder)
     try:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from gaussdet.errors import GaussDetError
+from gaussdet.utils.atomic import write_json
 
 
 @dataclass
@@ -92,51 +93,74 @@ def to_coco(det: Detections) -> dict:
 
 
 def write_coco(path: str | os.PathLike, det: Detections) -> None:
-    from gaussdet.utils.atomic import write_json
-
     write_json(path, to_coco(det), indent=None)
 
 
 def read_coco(path: str | os.PathLike) -> Detections:
-    """Read COCO-style detections. Boxes that are not finite or have no area are dropped
-    (counted in ``info['dropped_boxes']``)."""
+    """Read COCO-style detections (categories named by the prompts).
+
+    Boxes that cannot be used are dropped and counted by reason in ``info['dropped_on_load']``
+    (``unknown image id``, ``unknown category``, ``malformed``, ``nan``, ``empty``
+    (zero or negative size), ``outside image``); ``info['dropped_boxes']`` is the total.
+    """
     path = Path(path)
     if not path.is_file():
         raise GaussDetError("detection file not found", path)
     try:
         d = json.loads(path.read_text(encoding="utf-8-sig"))
         cats = sorted(d["categories"], key=lambda c: c["id"])
-        images = d["images"]
+        prompts = [str(c["name"]) for c in cats]
+        cat_index = {c["id"]: i for i, c in enumerate(cats)}
+        images = [(im["id"], Path(str(im["file_name"])).stem, int(im.get("width", 0) or 0), int(im.get("height", 0) or 0))
+                  for im in d["images"]]
         anns = d.get("annotations", [])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        if not isinstance(anns, list):
+            raise TypeError("'annotations' is not a list")
+        info = dict(d.get("info", {}) or {})
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise GaussDetError(f"not a COCO-style detection file ({type(e).__name__}: {e})", path) from None
-    prompts = [str(c["name"]) for c in cats]
-    cat_index = {c["id"]: i for i, c in enumerate(cats)}
+    if len(set(prompts)) != len(prompts):
+        raise GaussDetError("two categories have the same name", path)
     by_id = {}
-    det = Detections(prompts, {}, dict(d.get("info", {})))
-    for im in images:
-        stem = Path(str(im["file_name"])).stem
-        by_id[im["id"]] = stem
-        det.images[stem] = ImageDetections.empty(int(im.get("width", 0)), int(im.get("height", 0)))
+    det = Detections(prompts, {}, info)
+    for iid, stem, w, h in images:
+        by_id[iid] = stem
+        det.images[stem] = ImageDetections.empty(w, h)
     rows: dict[str, list] = {k: [] for k in det.images}
-    dropped = 0
+    dropped: dict[str, int] = {}
+
+    def drop(reason):
+        dropped[reason] = dropped.get(reason, 0) + 1
+
     for a in anns:
         try:
             x, y, w, h = (float(v) for v in a["bbox"])
-            stem = by_id[a["image_id"]]
-            lab = cat_index[a["category_id"]]
-        except (KeyError, TypeError, ValueError):
-            dropped += 1
+            score = float(a.get("score", np.nan))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            drop("malformed")
             continue
-        if not all(np.isfinite([x, y, w, h])) or w <= 0 or h <= 0:
-            dropped += 1
+        if a.get("image_id") not in by_id:
+            drop("unknown image id")
             continue
-        rows[stem].append((x, y, x + w, y + h, lab, float(a.get("score", np.nan))))
+        if a.get("category_id") not in cat_index:
+            drop("unknown category")
+            continue
+        stem = by_id[a["image_id"]]
+        im = det.images[stem]
+        if not all(np.isfinite([x, y, w, h])):
+            drop("nan")
+        elif w <= 0 or h <= 0:
+            drop("empty")
+        elif im.width > 0 and im.height > 0 and (x >= im.width or y >= im.height or x + w <= 0 or y + h <= 0):
+            drop("outside image")
+        else:
+            rows[stem].append((x, y, x + w, y + h, cat_index[a["category_id"]], score))
     for stem, r in rows.items():
         if r:
             arr = np.asarray(r, np.float64)
             im = det.images[stem]
             det.images[stem] = ImageDetections(arr[:, :4].astype(np.float32), arr[:, 4].astype(np.int64),
                                                arr[:, 5].astype(np.float32), im.width, im.height)
-    det.info["dropped_boxes"] = dropped
+    det.info["dropped_on_load"] = dropped
+    det.info["dropped_boxes"] = sum(dropped.values())
     return det

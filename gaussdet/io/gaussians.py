@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from plyfile import PlyData, PlyElement, PlyHeaderParseError
 
 from gaussdet.errors import GaussDetError
+from gaussdet.utils.atomic import atomic_path
 
 SH_C0 = 0.28209479177387814
 # f_rest count -> SH degree (3 channels * ((d+1)^2 - 1) coefficients)
@@ -169,8 +171,6 @@ def read_ply(path: str | os.PathLike, drop_invalid: bool = False) -> GaussianMod
     SH degree from the number of ``f_rest_*`` properties (channel-major layout).
     Rows with NaN/Inf are an error unless ``drop_invalid`` (then they are dropped).
     """
-    from plyfile import PlyData, PlyHeaderParseError
-
     path = Path(path)
     if not path.is_file():
         raise GaussDetError("file not found", path)
@@ -180,6 +180,7 @@ def read_ply(path: str | os.PathLike, drop_invalid: bool = False) -> GaussianMod
         raise GaussDetError(f"not a readable PLY file ({type(e).__name__}: {e})", path) from None
     except Exception as e:  # plyfile raises a variety of errors on truncated data
         raise GaussDetError(f"not a readable PLY file ({type(e).__name__}: {e})", path) from None
+    _check_ply_size(path, ply)
     if "vertex" not in [el.name for el in ply.elements]:
         raise GaussDetError("PLY has no 'vertex' element", path)
     v = ply["vertex"].data
@@ -229,6 +230,26 @@ def read_ply(path: str | os.PathLike, drop_invalid: bool = False) -> GaussianMod
     return model
 
 
+def _check_ply_size(path: Path, ply) -> None:
+    """A binary PLY must end where its header says: more bytes mean the header's vertex
+    count disagrees with the data (a truncated or appended write), and reading on would
+    silently give wrong Gaussians."""
+    if ply.text or any(p.__class__.__name__ == "PlyListProperty" for el in ply.elements for p in el.properties):
+        return  # ASCII or list properties: the size is not fixed by the header
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header")
+    if end < 0:
+        return
+    nl = head.find(b"\n", end)
+    header_len = nl + 1 if nl >= 0 else len(head)
+    expected = header_len + sum(el.count * el.data.dtype.itemsize for el in ply.elements)
+    size = path.stat().st_size
+    if size != expected:
+        raise GaussDetError(f"the header declares {expected - header_len} bytes of data but the file has "
+                            f"{size - header_len} (vertex count disagrees with the data size)", path)
+
+
 def ply_dtype(model: GaussianModel, with_normals: bool = True) -> list[tuple[str, str]]:
     k_rest = model.sh.shape[1] - 1
     props = [("x", "f4"), ("y", "f4"), ("z", "f4")]
@@ -248,9 +269,6 @@ def write_ply(path: str | os.PathLike, model: GaussianModel, with_normals: bool 
     Opens in any 3DGS viewer (SuperSplat, the INRIA SIBR viewer, gsplat). Extra
     properties are appended after ``rot_3``.
     """
-    from plyfile import PlyData, PlyElement
-
-    from gaussdet.utils.atomic import atomic_path
 
     n = len(model)
     arr = np.empty(n, dtype=ply_dtype(model, with_normals))

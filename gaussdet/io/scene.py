@@ -17,18 +17,55 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pycolmap
+from PIL import Image, UnidentifiedImageError
 
-from gaussdet.errors import GaussDetError
-from gaussdet.io.cameras import Camera, load_cameras
+from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.io import trainers
+from gaussdet.io.cameras import Camera, check_cameras, load_cameras
 from gaussdet.io.gaussians import GaussianModel, read_ply
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
 PLY_NAMES = ("point_cloud.ply", "scene_point_cloud.ply")
 
 
+@dataclass(frozen=True)
+class SceneConfig:
+    """Where a scene is and how to open it (the options of :func:`load_scene`).
+
+    path: a scene folder or a bare ``.ply``; iteration: ``point_cloud/iteration_N``
+    (default: the highest); images: the image folder (default ``PATH/images``); ply: the
+    Gaussians when ``path`` is a COLMAP or nerfstudio dataset; dataparser_transforms:
+    nerfstudio's (default: found next to the PLY); gsplat_normalize: the PLY is in
+    gsplat's normalised world (automatic for ``ckpt_*.pt``); downscale: use
+    ``images_<d>`` and scale the intrinsics; drop_invalid: drop Gaussians with NaN/Inf
+    values instead of refusing the file.
+    """
+
+    path: str
+    iteration: int | None = None
+    images: str | None = None
+    ply: str | None = None
+    dataparser_transforms: str | None = None
+    gsplat_normalize: bool | None = None
+    downscale: int = 1
+    drop_invalid: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.downscale, int) or self.downscale < 1:
+            raise ConfigError(f"downscale must be an integer >= 1, got {self.downscale}")
+        if self.iteration is not None and self.iteration < 0:
+            raise ConfigError(f"iteration must be >= 0, got {self.iteration}")
+
+
 @dataclass
 class Scene:
-    """Gaussians, cameras (sorted by name) and where the images are."""
+    """Gaussians, cameras (sorted by name) and where the images are.
+
+    Build one from files with :func:`open_scene`, or directly from a
+    :class:`GaussianModel` and a list of :class:`Camera` (no files needed).
+    ``source`` is the :class:`SceneConfig` it was opened with (None in memory).
+    """
 
     gaussians: GaussianModel
     cameras: list[Camera]
@@ -36,6 +73,10 @@ class Scene:
     ply_path: Path | None = None
     images_dir: Path | None = None
     meta: dict = field(default_factory=dict)
+    source: SceneConfig | None = None
+
+    def __post_init__(self):
+        check_cameras(self.cameras, self.root or "scene")
 
     def camera(self, name: str) -> Camera:
         for c in self.cameras:
@@ -66,8 +107,6 @@ class Scene:
 
 
 def read_image(path: str | os.PathLike, size: tuple[int, int] | None = None) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
-
     try:
         with Image.open(path) as im:
             im = im.convert("RGB")
@@ -127,8 +166,6 @@ def load_scene(
     if path.is_file():
         raise GaussDetError("expected a scene folder or a .ply file", path)
 
-    from gaussdet.io import trainers
-
     if ply is not None:
         ply_path = Path(ply)
     elif (path / "point_cloud").is_dir():
@@ -171,8 +208,6 @@ def load_scene(
     if gsplat_normalize:
         if cam_src is None or cam_src.name.endswith(".json"):
             raise GaussDetError("gsplat normalisation needs the dataset's COLMAP model (sparse/0)", path)
-        import pycolmap
-
         pts = np.array([p.xyz for p in pycolmap.Reconstruction(str(cam_src)).points3D.values()], np.float64)
         A = trainers.gsplat_normalization(cameras, pts if len(pts) else None)
         cameras = trainers.apply_similarity(cameras, A)
@@ -189,3 +224,17 @@ def load_scene(
     else:
         images_dir = path / sub if (path / sub).is_dir() else None
     return Scene(gaussians, cameras, root=path, ply_path=ply_path, images_dir=images_dir, meta=meta)
+
+
+def open_scene(path: str | os.PathLike | SceneConfig, **options) -> Scene:
+    """Open a trained scene as the CLI does: ``open_scene("output/garden")`` or
+    ``open_scene(SceneConfig(...))``; keyword options are :class:`SceneConfig`'s fields.
+    The returned scene remembers its ``source`` so a run can open it again."""
+    cfg = path if isinstance(path, SceneConfig) else SceneConfig(str(path), **options)
+    if isinstance(path, SceneConfig) and options:
+        raise ConfigError("give either a SceneConfig or keyword options, not both")
+    scene = load_scene(cfg.path, iteration=cfg.iteration, images=cfg.images, ply=cfg.ply,
+                       drop_invalid=cfg.drop_invalid, dataparser_transforms=cfg.dataparser_transforms,
+                       gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale)
+    scene.source = cfg
+    return scene

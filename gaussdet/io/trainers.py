@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from gaussdet.errors import GaussDetError
 from gaussdet.io.cameras import Camera
@@ -103,7 +104,6 @@ def gsplat_normalization(cams: list[Camera], points: np.ndarray | None) -> np.nd
 def read_gsplat_checkpoint(path: str | Path) -> GaussianModel:
     """gsplat ``ckpts/ckpt_{step}_rank{r}.pt``: ``splats`` = means, scales (log), quats (raw),
     opacities (logit), sh0 [N, 1, 3], shN [N, K-1, 3]."""
-    import torch
 
     path = Path(path)
     try:
@@ -138,67 +138,3 @@ def read_dataparser_transforms(path: str | Path) -> np.ndarray:
 def scaled_images(cams: list[Camera], factor: int) -> list[Camera]:
     """Cameras for nerfstudio's downscaled image folders (``images_2``...): K / factor."""
     return [c.scaled(1.0 / factor) for c in cams] if factor > 1 else cams
-
-
-# ---------------------------------------------------------------------------------------
-def alignment_check(scene, n_views: int = 4, min_views: int = 3) -> dict:
-    """Do the cameras see the Gaussians? Returns numbers and warnings naming the likely cause.
-
-    * ``projected``: fraction of Gaussians whose centre projects in front of and inside at
-      least ``min_views`` cameras (or all cameras if fewer);
-    * ``coverage``: mean rendered alpha over a few views at low resolution;
-    * ``image_agreement``: correlation of rendered and real grey levels (when images exist).
-    """
-
-    from gaussdet.render.view import render_view, scene_tensors
-
-    g = scene.gaussians
-    cams = scene.cameras
-    out = {"warnings": []}
-    if not cams:
-        out["warnings"].append("no cameras: nothing to check")
-        return out
-    n = len(g)
-    sample = np.random.default_rng(0).choice(n, min(n, 20000), replace=False)
-    P = g.means[sample].astype(np.float64)
-    counts = np.zeros(len(sample), int)
-    for c in cams:
-        pc = P @ c.viewmat[:3, :3].T + c.viewmat[:3, 3]
-        z = pc[:, 2]
-        uv = pc[:, :2] / np.where(z > 1e-6, z, 1)[:, None] * [c.K[0, 0], c.K[1, 1]] + [c.K[0, 2], c.K[1, 2]]
-        counts += (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
-    out["projected"] = float((counts >= min(min_views, len(cams))).mean())
-    st = scene_tensors(g)
-    covs, corr = [], []
-    for c in cams[:: max(1, len(cams) // n_views)][:n_views]:
-        small = c.scaled(min(1.0, 160 / max(c.width, c.height)))
-        r = render_view(st, small)
-        covs.append(float(r.alphas.mean()))
-        if scene.images_dir is not None:
-            try:
-                img = scene.load_image(small)
-                a = img.mean(-1).reshape(-1).astype(np.float64)
-                b = (r.colors.clamp(0, 1).numpy().mean(-1) * 255).reshape(-1)
-                if a.std() > 1 and b.std() > 1:
-                    corr.append(float(np.corrcoef(a, b)[0, 1]))
-            except GaussDetError:
-                pass
-    out["coverage"] = float(np.mean(covs))
-    if corr:
-        out["image_agreement"] = float(np.mean(corr))
-    med = float(np.median(np.linalg.norm(g.means - g.means.mean(0), axis=1)))
-    cam_d = float(np.median([np.linalg.norm(c.center - g.means.mean(0)) for c in cams]))
-    out["scene_radius_over_camera_distance"] = med / max(cam_d, 1e-9)
-    if out["projected"] < 0.05:
-        out["warnings"].append("almost no Gaussian projects into the cameras: the cameras are probably in another "
-                               "world frame (nerfstudio: give dataparser_transforms.json; gsplat: normalised frame)")
-    elif out["projected"] < 0.4 or out["coverage"] < 0.05:
-        ratio = out["scene_radius_over_camera_distance"]
-        cause = "wrong scale (Gaussians far larger than the camera rig)" if ratio > 3 else (
-            "wrong scale (Gaussians far smaller than the camera rig)" if ratio < 0.02 else "wrong world frame")
-        out["warnings"].append(f"few Gaussians are seen by the cameras ({out['projected']:.0%}, coverage "
-                               f"{out['coverage']:.0%}): likely {cause}")
-    if corr and out.get("image_agreement", 1.0) < 0.2:
-        out["warnings"].append(f"renders do not look like the images (correlation {out['image_agreement']:.2f}): "
-                               "wrong image folder, image order or downscale factor")
-    return out

@@ -10,13 +10,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from skimage.segmentation import felzenszwalb
+
+from gaussdet.masks.langsplat import write_mask_files
 
 SCALES = {"s": 60, "m": 200, "l": 700}
 
 
 def classical_masks(image: np.ndarray, min_size: int = 40, scales: dict[str, int] = SCALES) -> list[list[np.ndarray]]:
     """[H, W, 3] uint8 -> boolean masks per layer (default, s, m, l)."""
-    from skimage.segmentation import felzenszwalb
 
     img = image.astype(np.float64) / 255.0
     layers = {}
@@ -28,7 +30,6 @@ def classical_masks(image: np.ndarray, min_size: int = 40, scales: dict[str, int
 
 def write_classical_masks(scene, out_dir: str | Path, progress: bool = True) -> Path:
     """Segment every camera's image into ``OUT/<name>_s.npy`` (resumable, atomic files)."""
-    from gaussdet.masks.langsplat import write_mask_files
 
     return write_mask_files(scene, out_dir, lambda img: (classical_masks(img), img.shape[:2]), "classical masks",
                             progress)

@@ -7,8 +7,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import READ_ERRORS, GaussDetError
+from gaussdet.utils.atomic import save_npy
 
 LEVELS = ("default", "s", "m", "l")
 
@@ -32,7 +34,6 @@ class MaskSet:
 def write_mask_file(path: str | os.PathLike, layers: list[list[np.ndarray]], shape: tuple[int, int]) -> None:
     """Write boolean masks per layer (default, s, m, l) as a ``_s.npy`` file with global ids.
     Within a layer, later masks overwrite earlier ones (LangSplat's ``seg_map[mask] = i``)."""
-    from gaussdet.utils.atomic import save_npy
 
     seg = np.full((4, *shape), -1.0, np.float32)
     offset = 0
@@ -47,7 +48,6 @@ def write_mask_files(scene, out_dir: str | os.PathLike, segment, desc: str, prog
     """``OUT/<camera>_s.npy`` for every camera of ``scene``: ``segment(image)`` returns
     (layers, (h, w)) for :func:`write_mask_file`. Files already there are kept, so an
     interrupted run resumes where it stopped; each file is written atomically."""
-    from tqdm import tqdm
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -84,8 +84,10 @@ def load_masks(folder: str | os.PathLike, cameras, max_side: int | None = 160) -
         p = folder / f"{c.name}_s.npy"
         try:
             a = np.load(p)
-        except (OSError, ValueError) as e:
+        except READ_ERRORS as e:
             raise GaussDetError(f"unreadable mask file ({e})", p) from None
+        if a.dtype.kind not in "iuf":
+            raise GaussDetError(f"mask array has dtype {a.dtype}; expected integer or float ids", p)
         if a.ndim != 3 or a.shape[0] != 4:
             raise GaussDetError(f"mask array has shape {a.shape}; expected [4, H, W] (default, s, m, l)", p)
         fh, fw = a.shape[1:]

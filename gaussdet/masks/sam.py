@@ -20,8 +20,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
+from PIL import Image
 
+from gaussdet.boxes import nms
 from gaussdet.errors import GaussDetError
+from gaussdet.masks.langsplat import write_mask_files
 
 SETTINGS = dict(points_per_side=32, pred_iou_thresh=0.7, box_nms_thresh=0.7, stability_score_thresh=0.85,
                 min_mask_region_area=100)
@@ -45,8 +49,6 @@ def _boxes(masks: np.ndarray) -> np.ndarray:
 
 
 def box_nms(masks: np.ndarray, scores: np.ndarray, thr: float) -> np.ndarray:
-    from gaussdet.detect.hf_open import nms
-
     return nms(_boxes(masks), scores, thr) if len(masks) else np.zeros(0, np.int64)
 
 
@@ -102,14 +104,12 @@ def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.n
 def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: str = "vit_h", device: str | None = None,
                     progress: bool = True) -> Path:
     """Segment every image into ``OUT/<name>_s.npy`` (one file per image, atomic, resumable)."""
-    from gaussdet.masks.langsplat import write_mask_files
 
     if not checkpoint:
         raise GaussDetError("SAM needs --checkpoint (e.g. sam_vit_h_4b8939.pth from the segment-anything release)")
     if not Path(checkpoint).is_file():
         raise GaussDetError("SAM checkpoint not found", checkpoint)
     try:
-        import torch
         from segment_anything import SamPredictor, sam_model_registry
     except ImportError as e:
         raise GaussDetError(f"SAM needs the segment-anything package: pip install 'gaussdet[sam]' ({e})") from None
@@ -119,7 +119,6 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
 
     def segment(img):
         if img.shape[0] > 1080:  # LangSplat: downscale to 1080p
-            from PIL import Image
 
             s = 1080 / img.shape[0]
             img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), 1080), Image.BILINEAR))

@@ -11,6 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from gaussdet.utils.atomic import save_npz
 
 
 @dataclass
@@ -23,8 +26,6 @@ class NeighborIndex:
 
     @classmethod
     def build(cls, means: np.ndarray, k: int = 16) -> "NeighborIndex":
-        from scipy.spatial import cKDTree
-
         k = min(k, len(means))
         d, idx = cKDTree(means).query(means, k=k, workers=-1)
         d = np.asarray(d, np.float64).reshape(len(means), k)
@@ -38,8 +39,6 @@ class NeighborIndex:
                    float(np.median(d[:, -1])) if k > 1 else 1.0)
 
     def save(self, path: str | Path) -> None:
-        from gaussdet.utils.atomic import save_npz
-
         save_npz(path, idx=self.idx, dist2=self.dist2, rev_ptr=self.rev_ptr, rev_idx=self.rev_idx,
                  median_nn=np.array(self.median_nn))
 

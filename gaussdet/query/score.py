@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.query.knn import NeighborIndex
 
 
@@ -36,7 +36,7 @@ class QueryConfig:
 
     def __post_init__(self):
         if self.score_norm not in ("max", "sum"):
-            raise ValueError("score_norm must be 'max' or 'sum'")
+            raise ConfigError(f"score_norm must be 'max' or 'sum', got '{self.score_norm}'")
 
 
 @dataclass

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from gaussdet.render import gsplat_backend
 from gaussdet.render._project import Projection, project
 from gaussdet.render._raster import build_rows, composite, tiles_to_image
 
@@ -90,8 +91,6 @@ def rasterize(
     """
     _check(means, quats, scales, opacities, colors)
     if backend == "gsplat" or (backend == "auto" and means.is_cuda):
-        from gaussdet.render import gsplat_backend
-
         if backend == "gsplat" or gsplat_backend.available():
             if render_depth:
                 raise ValueError("render_depth is implemented by the torch backend only (backend='torch')")

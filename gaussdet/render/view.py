@@ -11,7 +11,7 @@ from torch import Tensor
 from gaussdet.io.cameras import Camera
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.render._project import sh_to_color
-from gaussdet.render.rasterize import RenderOutput, rasterize
+from gaussdet.render.rasterize import RenderOutput, pixel_weights, rasterize
 
 
 @dataclass
@@ -92,7 +92,6 @@ def render_label_map(
         acc = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, onehot, vm, K,
                         cam.width, cam.height, **kwargs).colors
     else:
-        from gaussdet.render.rasterize import pixel_weights
 
         Wm = pixel_weights(scene.means, scene.quats, scene.scales, scene.opacities, vm, K, cam.width, cam.height, **kwargs)
         pix, gid = Wm.indices()

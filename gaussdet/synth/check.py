@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from gaussdet.boxes import box_iou
-from gaussdet.eval.common import query_filename
 from gaussdet.synth.sources import _bbox, instance_mask, load_gt
 from gaussdet.utils.atomic import save_png
+from gaussdet.utils.names import query_filename
 
 
 def write_gt_predictions(scene_dir: str | Path, out: str | Path) -> Path:

@@ -21,10 +21,20 @@ import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
 
 from gaussdet.errors import GaussDetError
+from gaussdet.io.cameras import read_inria_cameras
 from gaussdet.io.detections import Detections, ImageDetections
+from gaussdet.io.gaussians import read_ply
+from gaussdet.io.scene import find_ply
+from gaussdet.render.view import render_label_map, scene_tensors
+from gaussdet.synth.referring import referent
+from gaussdet.utils.atomic import save_npy, write_json
 
 
 @dataclass(frozen=True)
@@ -71,8 +81,6 @@ def _parsed_at(path: str, mtime_ns: int, size: int, parse):
 
 
 def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
-    from PIL import Image
-
     return np.asarray(Image.open(scene_dir / "gt" / "instance_masks" / f"{frame}.png")).astype(np.int64) - 1
 
 
@@ -143,8 +151,6 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
                         p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0,
                         frames: list[str] | None = None) -> Detections:
     """A referring detector: each sentence is a prompt; one box (or none) per view."""
-    from gaussdet.io.cameras import read_inria_cameras
-    from gaussdet.synth.referring import referent
 
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
@@ -199,15 +205,6 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
     structure pieces; m = objects and structures; l = stacks merged (an apple with its
     book) and structures; default = m. Resumable: existing files are kept.
     """
-    import torch
-    from tqdm import tqdm
-
-    from gaussdet.io.cameras import read_inria_cameras
-    from gaussdet.io.gaussians import read_ply
-    from gaussdet.io.scene import find_ply
-    from gaussdet.render.view import render_label_map, scene_tensors
-    from gaussdet.utils.atomic import save_npy, write_json
-
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     gt = load_gt(scene_dir)
     objs = gt["objects"]
@@ -279,8 +276,6 @@ def _wall_index(means: np.ndarray) -> np.ndarray:
 
 
 def _boundary_noise(rng, mask, px):
-    import cv2
-
     if px <= 0:
         return mask
     k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)

@@ -20,8 +20,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+from plyfile import PlyData, PlyElement
 from tqdm import tqdm
 
 from gaussdet.io.cameras import write_inria_cameras
@@ -29,7 +31,7 @@ from gaussdet.io.gaussians import write_ply
 from gaussdet.render.view import render_label_map, render_view, scene_tensors, to_uint8
 from gaussdet.synth.referring import referring_expressions
 from gaussdet.synth.scene import SynthScene
-from gaussdet.utils.atomic import save_npz, save_png, write_json
+from gaussdet.utils.atomic import atomic_path, save_npz, save_png, write_json, write_text
 
 MIN_LABEL_PIXELS = 30
 
@@ -76,7 +78,6 @@ def write_scene(scene: SynthScene, out: str | os.PathLike, eval_every: int = 4, 
 
 def _components(mask: np.ndarray) -> list[np.ndarray]:
     """Outer polygons (float [x, y] lists) of the connected parts of a binary mask."""
-    import cv2
 
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     return [c[:, 0, :].astype(np.float64) for c in contours if cv2.contourArea(c) >= 4 and len(c) >= 3]
@@ -126,10 +127,6 @@ def _write_ref_lerf(scene: SynthScene, masks, exprs, folder: Path) -> None:
 
 
 def _write_scannet(scene: SynthScene, folder: Path) -> None:
-    from plyfile import PlyData, PlyElement
-
-    from gaussdet.utils.atomic import atomic_path, write_text
-
     g = scene.gaussians
     arr = np.empty(len(g), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("label", "u2")])
     arr["x"], arr["y"], arr["z"] = g.means.T

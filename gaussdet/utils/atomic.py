@@ -8,6 +8,7 @@ never leaves a truncated artifact that a later run would trust.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
@@ -16,15 +17,24 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+from PIL import Image
+
+from gaussdet.errors import GaussDetError
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it onto ``path``."""
+    """Yield a temporary path next to ``path``; on success rename it onto ``path``.
+
+    A write that fails (a full disk, a file-size limit, a name too long, no permission)
+    raises one :class:`GaussDetError` naming ``path`` and leaves no partial file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     sfx = suffix if suffix is not None else path.suffix
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{sfx}", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:40]}.", suffix=f".tmp{sfx}", dir=path.parent)
+    except OSError as e:
+        raise GaussDetError(f"cannot write ({_why(e)})", path) from None
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -33,17 +43,30 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as e:
+        raise GaussDetError(f"cannot write ({_why(e)})", path) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+
+
+def _why(e: OSError) -> str:
+    if e.errno == errno.ENOSPC:
+        return "the disk is full"
+    if e.errno == errno.EFBIG:
+        return "file size limit exceeded"
+    if e.errno == errno.ENAMETOOLONG:
+        return "file name too long"
+    return e.strerror or type(e).__name__
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:
@@ -71,7 +94,6 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
 
     PNG is written without timestamps, so equal arrays give equal bytes.
     """
-    from PIL import Image
 
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")

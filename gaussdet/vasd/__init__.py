@@ -8,7 +8,7 @@ coordinates and significance, and the visibility score s_iv of every group.
 significance, over each group's top-K views: cheap enough to redo for any new prompt.
 """
 
-from gaussdet.vasd.stats import ViewStats, VASDConfig, compute_view_stats, load_view_stats, save_view_stats
+from gaussdet.vasd.stats import VASDConfig, ViewStats, compute_view_stats, load_view_stats, save_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
 
 __all__ = ["VASD", "VASDConfig", "ViewStats", "bbox_baseline", "compute_view_stats", "load_view_stats",

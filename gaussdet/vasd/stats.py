@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -9,7 +10,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import READ_ERRORS, ConfigError, GaussDetError
+from gaussdet.render.rasterize import isolated_group_weights, rasterize
+from gaussdet.render.view import camera_tensors
+from gaussdet.utils.atomic import save_npz
 
 DEFAULT_KS = (20, 40, 60, 80, 120, 0)  # 0 = all views (|V|)
 
@@ -33,9 +37,9 @@ class VASDConfig:
 
     def __post_init__(self):
         if not self.ks or any(k < 0 for k in self.ks):
-            raise ValueError("ks must be non-empty, each >= 0 (0 = all views)")
+            raise ConfigError(f"ks must be non-empty, each >= 0 (0 = all views), got {self.ks}")
         if not (0 <= self.significance_threshold < 1 and 0 <= self.opacity_threshold < 1):
-            raise ValueError("thresholds must be in [0, 1)")
+            raise ConfigError("opacity and significance thresholds must be in [0, 1)")
 
 
 @dataclass
@@ -70,8 +74,6 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
         st: SceneTensors of the scene; cameras: the views with label maps.
         group_ids: [N] int group per Gaussian (-1 = none; such Gaussians never vote).
     """
-    from gaussdet.render.rasterize import isolated_group_weights, rasterize
-    from gaussdet.render.view import camera_tensors
 
     n = len(st)
     gids = np.asarray(group_ids)
@@ -122,10 +124,6 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
 
 
 def save_view_stats(path: str | Path, vs: ViewStats) -> None:
-    import json
-
-    from gaussdet.utils.atomic import save_npz
-
     counts = np.array([len(a) for a in vs.gid], np.int64)
     save_npz(path, level=np.array(vs.level), view_names=np.array(json.dumps(vs.view_names)),
              sizes=np.array(vs.sizes, np.int32), group_ids=vs.group_ids.astype(np.int32), counts=counts,
@@ -137,8 +135,6 @@ def save_view_stats(path: str | Path, vs: ViewStats) -> None:
 
 
 def load_view_stats(path: str | Path) -> ViewStats:
-    import json
-
     try:
         z = np.load(path)
         counts = z["counts"]
@@ -147,5 +143,5 @@ def load_view_stats(path: str | Path) -> ViewStats:
                          z["group_ids"], np.split(z["gid"], splits), np.split(z["px"], splits),
                          np.split(z["py"], splits), np.split(z["sig"], splits), z["visibility"], z["boxes"],
                          json.loads(str(z["meta"])))
-    except (OSError, KeyError, ValueError) as e:
+    except READ_ERRORS as e:
         raise GaussDetError(f"not a VASD view-statistics file ({e})", path) from None

@@ -6,10 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaussdet.boxes import box_iou
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import Detections
 from gaussdet.labelmap import build_label_map
-from gaussdet.vasd.stats import ViewStats, VASDConfig
+from gaussdet.vasd.stats import VASDConfig, ViewStats
 
 
 @dataclass
@@ -84,7 +85,6 @@ def bbox_baseline(stats: ViewStats, det: Detections) -> VASD:
     label is the group's vote there (no vote where no detection overlaps); the
     distribution is the vote histogram over views (majority vote). There is no background
     class: that is the baseline's weakness the paper measures."""
-    from gaussdet.boxes import box_iou
 
     C = len(det.prompts)
     V, G = stats.visibility.shape

@@ -14,9 +14,21 @@ import socket
 import time
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+import torch
+from PIL import Image
 
 from gaussdet.errors import GaussDetError
+from gaussdet.io.cameras import Camera, intrinsics
+from gaussdet.pipeline import Pipeline, overlay
+from gaussdet.render._project import quat_to_rotmat
+from gaussdet.render.view import render_view, to_uint8
+from gaussdet.synth.shapes import rotmat_to_quat
+from gaussdet.utils.atomic import save_png
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the file backend)
 
 HIGHLIGHT = np.array([1.0, 0.15, 0.1])
 
@@ -33,10 +45,6 @@ def port_free(host: str, port: int) -> bool:
 
 def quat_rotmats(quats: np.ndarray) -> np.ndarray:
     """[N, 4] wxyz -> [N, 3, 3] rotation matrices (numpy twin of render._project.quat_to_rotmat)."""
-    import torch
-
-    from gaussdet.render._project import quat_to_rotmat
-
     return quat_to_rotmat(torch.as_tensor(np.asarray(quats, np.float64))).numpy()
 
 
@@ -48,8 +56,6 @@ def covariances(scales: np.ndarray, quats: np.ndarray) -> np.ndarray:
 
 
 def rotmat_wxyz(R: np.ndarray) -> np.ndarray:
-    from gaussdet.synth.shapes import rotmat_to_quat
-
     return rotmat_to_quat(R[None])[0]
 
 
@@ -60,16 +66,14 @@ class GaussDetViewer:
             import viser
         except ImportError:
             raise GaussDetError("the viewer needs viser: pip install 'gaussdet[viewer]'") from None
-        from gaussdet.query.engine import QueryEngine
-
         self.log = log
         t0 = time.perf_counter()
-        self.engine = QueryEngine(out, log=self._status_log)
+        self.pipe = Pipeline.open(out, log=self._status_log)
         self.out = Path(out)
         if not port_free(host, port):
             raise GaussDetError(f"port {port} on {host} is in use (give another with --port)")
-        pipe = self.engine.pipeline()
-        self.scene = pipe.scene
+        self.scene = self.pipe.scene
+        self.labels_ = list(self.pipe.config.labels)
         g = self.scene.gaussians
         n = len(g)
         self.index = np.arange(n)
@@ -111,12 +115,12 @@ class GaussDetViewer:
                                                               if shown < n else ""))
         self.query_box = gui.add_text("Query", "")
         self.ask = gui.add_button("Ask")
-        self.labels = gui.add_dropdown("Labels / earlier", ["(pick)"] + self.engine.labels)
-        self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, self.engine.qcfg.select_threshold)
+        self.labels = gui.add_dropdown("Labels / earlier", ["(pick)"] + self.labels_)
+        self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, self.pipe.config.query.select_threshold)
         self.status = gui.add_markdown("Type a label or a referring expression and press Ask.")
-        levels = list(self.engine.groups.levels)
+        levels = list(self.pipe.groups().levels)
         self.level = gui.add_dropdown("Group level", levels, initial_value="m" if "m" in levels else levels[0])
-        self.group = gui.add_slider("Group", 0, max(0, self.engine.groups.num_groups(self.level.value) - 1), 1, 0)
+        self.group = gui.add_slider("Group", 0, max(0, self.pipe.groups().num_groups(self.level.value) - 1), 1, 0)
         self.show_group = gui.add_button("Show group VASD")
         self.vasd_image = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="VASD")
         self.vasd_text = gui.add_markdown("")
@@ -126,7 +130,7 @@ class GaussDetViewer:
         self.labels.on_update(lambda ev: self._pick_label())
         self.threshold.on_update(lambda ev: self._rethreshold())
         self.show_group.on_click(lambda ev: self.show_vasd(self.level.value, int(self.group.value)))
-        self.level.on_update(lambda ev: setattr(self.group, "max", max(0, self.engine.groups.num_groups(self.level.value) - 1)))
+        self.level.on_update(lambda ev: setattr(self.group, "max", max(0, self.pipe.groups().num_groups(self.level.value) - 1)))
         self.export.on_click(lambda ev: self.export_selection(ev.client))
         self.snap.on_click(lambda ev: self.save_view(ev.client))
 
@@ -144,7 +148,7 @@ class GaussDetViewer:
         self.status.content = f"Answering '{text}'..."
         try:
             t = time.perf_counter()
-            self.result = self.engine.answer(text)
+            self.result = self.pipe.answer(text)
             dt = time.perf_counter() - t
         except GaussDetError as e:
             self.result = None
@@ -154,7 +158,7 @@ class GaussDetViewer:
             return
         if text not in self.history:
             self.history.append(text)
-            self.labels.options = ["(pick)"] + self.engine.labels + [h for h in self.history if h not in self.engine.labels]
+            self.labels.options = ["(pick)"] + self.labels_ + [h for h in self.history if h not in self.labels_]
         sel = self.highlight(self.result.scores)
         self.status.content = f"**{text}**: {int(sel.sum()):,} Gaussians selected ({dt * 1000:.0f} ms)"
 
@@ -179,16 +183,11 @@ class GaussDetViewer:
 
     def show_vasd(self, level: str, group: int) -> None:
         """Bar chart of a group's VASD (background first) and its top views."""
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        d = self.engine.label_vasd()[level]
+        d = self.pipe.label_vasd()[level].distribution(self.pipe.config.query.topk)
         if not 0 <= group < len(d):
             self.status.content = f"level {level} has {len(d)} groups"
             return
-        names = ["background"] + self.engine.labels
+        names = ["background"] + self.labels_
         fig, ax = plt.subplots(figsize=(4, 2.6))
         ax.bar(range(len(names)), d[group], color=["#888888"] + ["#1A6566"] * (len(names) - 1))
         ax.set_xticks(range(len(names)))
@@ -199,18 +198,13 @@ class GaussDetViewer:
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=90)
         plt.close(fig)
-        from PIL import Image
-
         self.vasd_image.image = np.asarray(Image.open(buf).convert("RGB"))
-        vis_path = self.out / "vasd" / f"views_{level}.npz"
-        if vis_path.is_file():
-            from gaussdet.vasd.stats import load_view_stats
-
-            vs = load_view_stats(vis_path)
+        vs = self.pipe.store.load_view_stats(level) if self.pipe.store.views_path(level).is_file() else None
+        if vs is not None:
             top = np.argsort(-vs.visibility[:, group], kind="stable")[:5]
             self.vasd_text.content = "Top views: " + ", ".join(
                 f"{vs.view_names[i]} ({vs.visibility[i, group]:.2f})" for i in top)
-        sel = self.engine.groups.levels[level] == group
+        sel = self.pipe.groups().levels[level] == group
         self.splats.rgbs = np.where(sel[self.index][:, None], 0.35 * self.base_rgb + 0.65 * HIGHLIGHT,
                                     0.35 * self.base_rgb).astype(np.float32)
 
@@ -224,14 +218,10 @@ class GaussDetViewer:
                 cl.camera.position = c2w[:3, 3]
 
     def export_selection(self, client=None) -> Path | None:
-        from gaussdet.eval.common import query_filename
-        from gaussdet.io.gaussians import write_ply
-
         if self.result is None:
             self.status.content = "Nothing selected yet."
             return None
-        path = self.out / "segments" / f"{query_filename(self.result.query)}.ply"
-        write_ply(path, self.scene.gaussians.subset(self.selection()))
+        path = self.pipe.store.save_segment(self.result.query, self.scene.gaussians.subset(self.selection()))
         if client is not None:
             client.send_file_download(path.name, path.read_bytes())
         self.status.content = f"Saved {path}"
@@ -239,10 +229,6 @@ class GaussDetViewer:
 
     def save_view(self, client) -> Path | None:
         """Render the client's current camera with GaussDet's renderer, selection tinted."""
-        from gaussdet.io.cameras import Camera, intrinsics
-        from gaussdet.render.view import render_view, to_uint8
-        from gaussdet.utils.atomic import save_png
-
         if client is None:
             return None
         cam = client.camera
@@ -253,14 +239,10 @@ class GaussDetViewer:
         c2w = np.eye(4)
         c2w[:3, :3], c2w[:3, 3] = R, np.asarray(cam.position)
         view = Camera("viewer", np.linalg.inv(c2w), intrinsics(f, f, w / 2, h / 2), w, h)
-        img = to_uint8(render_view(self.engine.pipeline().st, view).colors)
+        img = to_uint8(render_view(self.pipe.scene_tensors, view).colors)
         if self.result is not None:
-            import torch
-
             sel = torch.as_tensor(self.selection()[:, None].astype(np.float32))
-            m = render_view(self.engine.pipeline().st, view, features=sel).colors[..., 0].numpy() >= 0.5
-            from gaussdet.pipeline import overlay
-
+            m = render_view(self.pipe.scene_tensors, view, features=sel).colors[..., 0].numpy() >= 0.5
             img = overlay(img, m)
         path = self.out / "views" / f"view_{int(time.time())}.png"
         save_png(path, img)

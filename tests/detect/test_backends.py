@@ -60,11 +60,11 @@ def test_qwen_tiny_model_real_path():
     det = QwenDetector(model_obj=model, processor=proc, max_new_tokens=4)
     reply, input_hw = det.generate(image(70, 90), "the red mug")
     assert isinstance(reply, str) and input_hw[0] % 28 == 0 and input_hw[1] % 28 == 0
-    d = det.detect(image(70, 90), ["mug", "bowl"], "frame_1")  # random weights: garbage text, no boxes, no crash
+    d, _ = det.detect(image(70, 90), ["mug", "bowl"], "frame_1")  # random weights: garbage text, no boxes, no crash
     assert d.boxes.shape[1] == 4 and np.isnan(d.scores).all()
     # canned reply through the same mapping: a box in input pixels lands in original pixels
     det.generate = lambda img, t: ('```json\n[{"bbox_2d": [0, 0, %d, %d]}]\n```' % input_hw[::-1], input_hw)
-    d = det.detect(image(70, 90), ["mug"], "f")
+    d, _ = det.detect(image(70, 90), ["mug"], "f")
     np.testing.assert_allclose(d.boxes, [[0, 0, 90, 70]], atol=1e-4)
 
 
@@ -73,7 +73,7 @@ def test_owlv2_tiny_model_from_local_path(tmp_path):
     path = tiny_models.tiny_owlv2(tmp_path / "owl")
     det = make_detector("owlv2", model=str(path), threshold=0.0)
     with pytest.warns(UserWarning, match="truncated"):
-        d = det.detect(image(50, 70), ["a red mug", "the apple on top of the blue book next to the bowl"])
+        d, _ = det.detect(image(50, 70), ["a red mug", "the apple on top of the blue book next to the bowl"])
     assert len(d) > 0 and d.boxes.shape[1] == 4
     assert (d.boxes[:, [0, 2]] <= 70).all() and (d.boxes[:, [1, 3]] <= 50).all() and (d.boxes >= 0).all()
     assert set(d.labels.tolist()) <= {0, 1} and np.isfinite(d.scores).all()
@@ -91,7 +91,7 @@ def test_grounding_dino_tiny_model_from_local_path(tmp_path):
     pytest.importorskip("transformers")
     path = tiny_models.tiny_grounding_dino(tmp_path / "gd")
     det = make_detector("grounding-dino", model=str(path), threshold=0.0, text_threshold=0.0)
-    d = det.detect(image(60, 90), ["red mug", "toy car"])
+    d, _ = det.detect(image(60, 90), ["red mug", "toy car"])
     assert d.boxes.shape[1] == 4 and set(d.labels.tolist()) <= {0, 1}
     assert det.match("Red Mug", ["red mug", "toy car"]) == 0 and det.match("zzz", ["red mug"]) == -1
 
@@ -147,8 +147,8 @@ def test_openai_endpoint_client(server):
     img = image(112, 140)  # smart_resize keeps 112x140
     outs = det.detect_many([(img, "a"), (img, "b")], ["mug", "fail-once bowl"])
     assert len(_Handler.calls) == 5  # 2 images x 2 prompts + 1 retry after a 503
-    for d in outs:
-        assert len(d) == 2
+    for d, dropped in outs:
+        assert len(d) == 2 and dropped == {}
         np.testing.assert_allclose(d.boxes[0], [28, 28, 56, 84])
 
 

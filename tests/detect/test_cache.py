@@ -1,7 +1,7 @@
 import numpy as np
 
 from gaussdet.detect import detect_scene
-from gaussdet.detect.base import Detector
+from gaussdet.detect.base import Detected, Detector
 from gaussdet.io.detections import ImageDetections
 from gaussdet.io.scene import load_scene
 from tests.helpers import write_inria_scene
@@ -15,7 +15,8 @@ class Counting(Detector):
     def detect(self, image, prompts, image_name=""):
         self.calls += 1
         h, w = image.shape[:2]
-        return ImageDetections(np.array([[1, 1, 10, 10]], np.float32), np.array([0]), np.array([0.9], np.float32), w, h)
+        return Detected(ImageDetections(np.array([[1, 1, 10, 10]], np.float32), np.array([0]),
+                                        np.array([0.9], np.float32), w, h), {})
 
 
 def test_cache_resumes_and_keys_change(tmp_path):

@@ -46,8 +46,14 @@ def tiny_owlv2(path: Path) -> Path:
 
 
 def tiny_grounding_dino(path: Path) -> Path:
-    from transformers import (BertTokenizer, GroundingDinoConfig, GroundingDinoForObjectDetection,
-                              GroundingDinoImageProcessor, GroundingDinoProcessor, SwinConfig)
+    from transformers import (
+        BertTokenizer,
+        GroundingDinoConfig,
+        GroundingDinoForObjectDetection,
+        GroundingDinoImageProcessor,
+        GroundingDinoProcessor,
+        SwinConfig,
+    )
 
     words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "a", "red", "mug", "bowl", "the", "toy", "car", "apple",
              "on", "of", "top", "book", "blue"]
@@ -82,8 +88,12 @@ CHAT_TEMPLATE = (
 
 def tiny_qwen25vl():
     from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import (PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration,
-                              Qwen2_5_VLProcessor)
+    from transformers import (
+        PreTrainedTokenizerFast,
+        Qwen2_5_VLConfig,
+        Qwen2_5_VLForConditionalGeneration,
+        Qwen2_5_VLProcessor,
+    )
 
     try:  # transformers >= 5 names the PIL (torchvision-free) image processor explicitly
         from transformers import Qwen2VLImageProcessorPil as Qwen2VLImageProcessor

@@ -5,10 +5,11 @@ from plyfile import PlyData, PlyElement
 from sklearn.metrics import adjusted_rand_score
 
 from gaussdet.errors import GaussDetError
-from gaussdet.grouping import FeatureConfig, GroupConfig, load_groups
+from gaussdet.grouping import ClusterConfig, FeatureConfig, load_groups
+from gaussdet.grouping.build import GroupingConfig, build_groups
 from gaussdet.grouping.features import _dedup_against_finer, level_feature, segment_normalize
+from gaussdet.grouping.groups import save_groups
 from gaussdet.grouping.importers import decode_code_book, import_laga, import_npy, import_opengaussian
-from gaussdet.grouping.pipeline import build_groups
 from gaussdet.io.scene import load_scene
 from gaussdet.masks import load_masks
 from gaussdet.masks.classical import classical_masks
@@ -41,20 +42,26 @@ def test_dedup_drops_repeated_coarse_masks():
 
 def test_groups_recover_objects(scene_masks, tmp_path):
     s = load_scene(scene_masks)
-    g, tm = build_groups(s, scene_masks / "masks", tmp_path, FeatureConfig(iterations=150), progress=False)
+    cfg = GroupingConfig(features=FeatureConfig(iterations=150))
+    cache = (tmp_path / "features.npz", "key-1")
+    g, tm = build_groups(s, scene_masks / "masks", cfg, cache, progress=False)
     gt = np.load(scene_masks / "gt" / "gaussians.npz")["instance_ids"]
     assert set(g.levels) == {"s", "m", "l"}
+    save_groups(tmp_path / "groups.npz", g)
     back = load_groups(tmp_path / "groups.npz", len(s.gaussians))
     np.testing.assert_array_equal(back.levels["m"], g.levels["m"])
     assert back.features.shape == (len(s.gaussians), 32) and back.mask_to_cluster["m"].shape[1] == 3
     obj = gt >= 0
     # m groups separate the objects (a loose bound: 150 iterations only)
     assert adjusted_rand_score(gt[obj], g.levels["m"][obj]) > 0.5
-    # resuming reuses the saved features
-    g2, _ = build_groups(s, scene_masks / "masks", tmp_path, FeatureConfig(iterations=150), progress=False)
+    # resuming reuses the saved features (same key), a different key retrains
+    g2, _ = build_groups(s, scene_masks / "masks", cfg, cache, progress=False)
     np.testing.assert_array_equal(g2.levels["m"], g.levels["m"])
-    gk, _ = build_groups(s, scene_masks / "masks", tmp_path / "k", FeatureConfig(iterations=20), GroupConfig(),
-                         method="kmeans", k=12, progress=False)
+    assert g2.meta["train_stats"] == {"resumed": True}
+    g3, _ = build_groups(s, scene_masks / "masks", cfg, (cache[0], "key-2"), progress=False)
+    assert g3.meta["train_stats"] != {"resumed": True}
+    gk, _ = build_groups(s, scene_masks / "masks", GroupingConfig(method="kmeans", k=12,
+                         features=FeatureConfig(iterations=20), cluster=ClusterConfig()), progress=False)
     assert gk.num_groups("m") == 12
 
 
@@ -73,7 +80,7 @@ def test_bad_masks(scene_masks, tmp_path):
     for c in s.cameras:
         np.save(tmp_path / "m" / f"{c.name}_s.npy", np.full((4, 96, 128), -1, np.float32))
     with pytest.raises(GaussDetError, match="level 's' has no masks"):
-        build_groups(s, tmp_path / "m", tmp_path / "o", FeatureConfig(iterations=5), progress=False)
+        build_groups(s, tmp_path / "m", GroupingConfig(features=FeatureConfig(iterations=5)), progress=False)
 
 
 def test_classical_masks_levels():

@@ -7,7 +7,8 @@ import torch
 from gaussdet.errors import GaussDetError
 from gaussdet.io.gaussians import GaussianModel, write_ply
 from gaussdet.io.scene import load_scene
-from gaussdet.io.trainers import alignment_check, camera_similarity, principal_axes
+from gaussdet.io.trainers import camera_similarity, principal_axes
+from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import render_view, scene_tensors
 from gaussdet.synth.shapes import rotmat_to_quat
 from tests.helpers import blob_model, ring_cameras, write_inria_scene

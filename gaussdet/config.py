@@ -1,0 +1,225 @@
+"""One typed, validated configuration for a run, composed of each stage's own config.
+
+``RunConfig`` holds what a run is asked (labels, queries, referring expressions, views)
+and how every stage is done:
+
+* ``scene``: :class:`~gaussdet.io.scene.SceneConfig` (where the scene is and its loader
+  options; filled in by the pipeline from the scene it is given),
+* ``masks``: :class:`MaskConfig` (2D instance masks: given, or made by SAM, the classical
+  segmenter or the synthetic simulation),
+* ``grouping``: :class:`~gaussdet.grouping.build.GroupingConfig` (method, k, instance
+  features, HDBSCAN parameters, or a given grouping),
+* ``detector``: :class:`DetectorConfig` (backend and its options, or given detection
+  files),
+* ``vasd``: :class:`~gaussdet.vasd.stats.VASDConfig` (view filtering, top-K ensemble, SBR),
+* ``query``: :class:`~gaussdet.query.score.QueryConfig` (thresholds, normalisation, filter),
+* ``label_assignment``: ``"vasd"`` (the paper) or ``"bbox"`` (the GaussDet + bbox baseline).
+
+Every config checks its values when built and says what is wrong in a
+:class:`~gaussdet.errors.ConfigError`. ``to_dict``/``from_dict`` round-trip exactly
+(this is ``OUT/run.json``); the API key is never written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import typing
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+from gaussdet.detect.registry import check_detector_name
+from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.grouping.build import GroupingConfig
+from gaussdet.io.scene import SceneConfig
+from gaussdet.query.score import QueryConfig
+from gaussdet.utils.atomic import write_json
+from gaussdet.vasd.stats import VASDConfig
+
+MASK_SOURCES = ("sam", "classical", "simulated")
+LABEL_ASSIGNMENTS = ("vasd", "bbox")
+API_KEY_ENV = "GAUSSDET_API_KEY"
+REPORT_KEY = "input_report"  # what the run found in its inputs (run.json only; not configuration)
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """2D instance masks: ``path`` (a folder of LangSplat ``<view>_s.npy``) or a ``source``
+    to make them (``sam`` with ``checkpoint``/``model_type``/``device``, ``classical``,
+    or ``simulated`` from a synthetic scene's ground truth, a measuring instrument)."""
+
+    path: str | None = None
+    source: str | None = None
+    checkpoint: str | None = None
+    model_type: str = "vit_h"
+    device: str | None = None
+
+    def __post_init__(self):
+        if self.source is not None and self.source not in MASK_SOURCES:
+            raise ConfigError(f"unknown mask source '{self.source}' (sam, classical or simulated)")
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """The 2D detector (``name``, see ``gaussdet.detect.registry``) and its options, or
+    detection files made elsewhere (``detections`` for the labels,
+    ``referring_detections`` for the sentences; COCO-style).
+
+    Options left None take the backend's default. ``timeout``/``retries`` bound every
+    request to an endpoint; ``batch_size`` images go to the detector at once.
+    ``api_key`` is not saved in run.json; it may also come from $GAUSSDET_API_KEY.
+    """
+
+    name: str | None = None
+    model: str | None = None
+    endpoint: str | None = None
+    api_key: str | None = field(default=None, repr=False)
+    threshold: float | None = None
+    text_threshold: float | None = None
+    nms_iou: float | None = None
+    device: str | None = None
+    concurrency: int | None = None
+    max_new_tokens: int | None = None
+    timeout: float = 60.0
+    retries: int = 2
+    batch_size: int | None = None
+    detections: str | None = None
+    referring_detections: str | None = None
+
+    def __post_init__(self):
+        if self.name is not None:
+            check_detector_name(self.name)
+        if not self.timeout > 0:
+            raise ConfigError(f"timeout must be > 0 seconds, got {self.timeout}")
+        if self.retries < 0:
+            raise ConfigError(f"retries must be >= 0, got {self.retries}")
+        for k in ("concurrency", "batch_size", "max_new_tokens"):
+            v = getattr(self, k)
+            if v is not None and v < 1:
+                raise ConfigError(f"{k} must be >= 1, got {v}")
+
+    def options(self) -> dict:
+        """Keyword options for ``make_detector`` (the backend's defaults where None)."""
+        keys = ("model", "endpoint", "threshold", "text_threshold", "nms_iou", "device", "concurrency",
+                "max_new_tokens")
+        opts = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+        if self.name == "qwen-openai":
+            opts.update(timeout=self.timeout, retries=self.retries)
+            key = self.api_key or os.environ.get(API_KEY_ENV)
+            if key:
+                opts["api_key"] = key
+        return opts
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run is asked and how (see the module docstring)."""
+
+    labels: tuple[str, ...] = ()
+    queries: tuple[str, ...] | None = None  # default: every label
+    referring: tuple[str, ...] = ()
+    views: tuple[str, ...] | None = None  # views for the mask PNGs (default: all)
+    scene: SceneConfig | None = None
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    grouping: GroupingConfig = field(default_factory=GroupingConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    vasd: VASDConfig = field(default_factory=VASDConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    label_assignment: str = "vasd"
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("labels", "queries", "referring", "views"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if isinstance(v, str) or not all(isinstance(x, str) for x in v):
+                raise ConfigError(f"{name} must be a list of texts, got {v!r}")
+            v = tuple(x.strip() for x in v)
+            if any(not x for x in v):
+                raise ConfigError(f"{name} has an empty entry")
+            if len(set(v)) != len(v):
+                dup = next(x for x in v if v.count(x) > 1)
+                raise ConfigError(f"{name} has '{dup}' twice")
+            object.__setattr__(self, name, v)
+        if not self.labels:
+            raise ConfigError('the label space is empty (give --labels "a;b;c")')
+        unknown = [q for q in self.query_texts if q not in self.labels]
+        if unknown:
+            raise ConfigError(f"query '{unknown[0]}' is not in the label space (--labels); "
+                              f"use 'gaussdet query' for new prompts")
+        if self.label_assignment not in LABEL_ASSIGNMENTS:
+            raise ConfigError(f"label_assignment must be 'vasd' or 'bbox', got '{self.label_assignment}'")
+
+    @property
+    def query_texts(self) -> tuple[str, ...]:
+        """The in-vocabulary queries answered by a run (every label by default)."""
+        return self.labels if self.queries is None else self.queries
+
+    def with_scene(self, scene: SceneConfig | None) -> "RunConfig":
+        return self if scene is None or scene == self.scene else replace(self, scene=scene)
+
+    # -- run.json ----------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["detector"]["api_key"] = None  # a secret: never written
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RunConfig":
+        return _build(cls, d, "config")
+
+    def save(self, path: str | os.PathLike, report: dict | None = None) -> None:
+        """Write run.json; ``report`` (e.g. boxes dropped on load) is kept beside the config."""
+        write_json(path, {**self.to_dict(), **({REPORT_KEY: report} if report else {})})
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "RunConfig":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise GaussDetError(f"not a GaussDet run configuration ({type(e).__name__})", path) from None
+        if isinstance(d, dict):
+            d = {k: v for k, v in d.items() if k != REPORT_KEY}
+        try:
+            return cls.from_dict(d)
+        except ConfigError as e:
+            raise GaussDetError(f"not a valid run configuration ({e})", path) from None
+
+
+def _build(cls, d, where: str):
+    """``cls(**d)`` with nested dataclasses built from dicts and lists made tuples."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where} must be an object, got {type(d).__name__}")
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ConfigError(f"unknown option '{where}.{unknown[0]}'")
+    hints = typing.get_type_hints(cls)
+    kw = {}
+    for k, v in d.items():
+        sub = _dataclass_in(hints[k])
+        if sub is not None and isinstance(v, dict):
+            v = _build(sub, v, f"{where}.{k}")
+        else:
+            v = _tuples(v)
+        kw[k] = v
+    try:
+        return cls(**kw)
+    except TypeError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def _dataclass_in(t):
+    if dataclasses.is_dataclass(t):
+        return t
+    for a in typing.get_args(t):
+        if dataclasses.is_dataclass(a):
+            return a
+    return None
+
+
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v

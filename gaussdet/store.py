@@ -1,0 +1,337 @@
+"""The run store: one object owns the OUT folder, its layout, its stage keys, and a typed
+save/load pair for every artifact.
+
+Layout (a contract)::
+
+    OUT/run.json                      the run's configuration (RunConfig.to_dict)
+    OUT/queries.json                  text -> file stem of every query answered here
+    OUT/instance_masks/<view>_s.npy   2D masks (when made here)
+    OUT/grouping/groups.npz           instance groups (grouping_kmeans/ for k-means)
+    OUT/grouping/features.npz         trained instance features (a resumable checkpoint)
+    OUT/detections/labels.json        COCO detections of the label space
+    OUT/detections/referring.json     COCO detections of the referring sentences
+    OUT/detections/ondemand/<key>.json  detections of prompts asked after the run
+    OUT/detections/cache/             per-image detector cache
+    OUT/vasd/views[_tag]_<level>.npz  per-view validity / significance / visibility
+    OUT/vasd/labels_<level>.npz       VASD of the label space
+    OUT/query/knn.npz                 16-NN graph for the bilateral filter
+    OUT/scores/<query>.npy            per-Gaussian score
+    OUT/segments/<query>.ply          the selected Gaussians (opens in any 3DGS viewer)
+    OUT/masks/<view>/<query>.png      binary masks of the selection
+    OUT/overlays/<query>/<view>.png   mask over the image for the first views
+
+Every artifact is written atomically next to a ``.key`` file: the digest of what it was
+made from, where every input file enters by a fingerprint of its *bytes* (blake2b,
+cached by (path, size, mtime_ns) in ``OUT/.gaussdet/fingerprints.json`` so a rerun
+rehashes nothing). A stage whose key matches is reused; a changed input recomputes
+exactly the stages that read it; a touched but unchanged file recomputes nothing. An
+artifact that cannot be read back (truncated, foreign) is reported and recomputed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gaussdet.config import RunConfig
+from gaussdet.errors import READ_ERRORS, GaussDetError
+from gaussdet.grouping.groups import Groups, load_groups, save_groups
+from gaussdet.io.detections import Detections, read_coco, write_coco
+from gaussdet.io.gaussians import GaussianModel, write_ply
+from gaussdet.query.knn import NeighborIndex
+from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json, write_text
+from gaussdet.utils.names import query_filename
+from gaussdet.vasd.stats import ViewStats, load_view_stats, save_view_stats
+from gaussdet.vasd.vasd import VASD
+
+_CHUNK = 1 << 22
+
+
+def digest(obj) -> str:
+    """A stable digest of a JSON-able description of inputs."""
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def array_digest(*arrays: np.ndarray) -> str:
+    """blake2b of arrays' bytes (with shapes and dtypes): content keys for data in memory."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+class Fingerprints:
+    """blake2b of file contents, cached by (path, size, mtime_ns)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._dirty = False
+        try:
+            self._cache = json.loads(path.read_text()) if path.is_file() else {}
+            if not isinstance(self._cache, dict):
+                self._cache = {}
+        except (OSError, ValueError):
+            self._cache = {}  # a damaged cache only costs a rehash
+
+    def file(self, path: str | os.PathLike) -> str:
+        p = Path(path).resolve()
+        try:
+            st = p.stat()
+        except OSError:
+            return "missing"
+        k = str(p)
+        hit = self._cache.get(k)
+        if isinstance(hit, list) and len(hit) == 3 and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
+            return hit[2]
+        h = hashlib.blake2b(digest_size=16)
+        try:
+            with open(p, "rb") as f:
+                while chunk := f.read(_CHUNK):
+                    h.update(chunk)
+        except OSError as e:
+            raise GaussDetError(f"cannot read ({e.strerror})", p) from None
+        self._cache[k] = [st.st_size, st.st_mtime_ns, h.hexdigest()]
+        self._dirty = True
+        return h.hexdigest()
+
+    def files(self, paths) -> str:
+        """One digest for several files (order-independent: sorted by name)."""
+        return digest(sorted((Path(p).name, self.file(p)) for p in paths))
+
+    def folder(self, folder: str | os.PathLike, pattern: str = "*") -> str:
+        folder = Path(folder)
+        return self.files(p for p in folder.rglob(pattern) if p.is_file()) if folder.is_dir() else "missing"
+
+    def flush(self) -> None:
+        if self._dirty:
+            try:
+                write_json(self.path, self._cache, indent=None)
+            except GaussDetError:
+                pass  # the cache is an optimisation; the run's own writes report a full disk
+            self._dirty = False
+
+
+@dataclass
+class Stage:
+    """An artifact plus the key of the inputs it was made from."""
+
+    name: str
+    path: Path
+    key: str
+
+    @property
+    def keyfile(self) -> Path:
+        return self.path.with_name(self.path.name + ".key")
+
+    def done(self) -> bool:
+        try:
+            return self.path.exists() and self.keyfile.is_file() and self.keyfile.read_text().strip() == self.key
+        except (OSError, UnicodeDecodeError):
+            return False
+
+    def mark(self) -> None:
+        write_text(self.keyfile, self.key + "\n")
+
+
+class RunStore:
+    """The OUT folder of one run. ``log`` receives warnings (damaged artifacts)."""
+
+    def __init__(self, out: str | os.PathLike, log=print):
+        self.out = Path(out)
+        self.log = log
+        if self.out.exists() and not self.out.is_dir():
+            raise GaussDetError("the output folder is an existing file, not a folder", self.out)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            probe = self.out / ".write_test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as e:
+            raise GaussDetError(f"output folder is not writable ({e.strerror})", self.out) from None
+        self.fingerprints = Fingerprints(self.out / ".gaussdet" / "fingerprints.json")
+        self.computed: list[str] = []  # stages made (not reused) by this process, in order
+        self._names: dict[str, str] | None = None
+
+    # -- stages ----------------------------------------------------------------------------
+    def stage(self, name: str, path: Path, inputs: dict) -> Stage:
+        return Stage(name, Path(path), digest(inputs))
+
+    def finish(self, stage: Stage) -> None:
+        stage.mark()
+        self.computed.append(stage.name)
+        self.fingerprints.flush()
+
+    def _damaged(self, path: Path, err) -> None:
+        self.log(f"warning: {path}: damaged or foreign artifact ({err}); recomputing it")
+
+    # -- run.json --------------------------------------------------------------------------
+    @property
+    def config_path(self) -> Path:
+        return self.out / "run.json"
+
+    def has_config(self) -> bool:
+        return self.config_path.is_file()
+
+    def save_config(self, cfg: RunConfig, report: dict | None = None) -> None:
+        cfg.save(self.config_path, report)
+
+    def load_config(self) -> RunConfig:
+        if not self.config_path.is_file():
+            raise GaussDetError("not a processed GaussDet folder (no run.json; run 'gaussdet run' first)", self.out)
+        return RunConfig.load(self.config_path)
+
+    # -- masks -----------------------------------------------------------------------------
+    @property
+    def mask_dir(self) -> Path:
+        return self.out / "instance_masks"
+
+    # -- groups ----------------------------------------------------------------------------
+    def grouping_dir(self, method: str) -> Path:
+        return self.out / ("grouping" if method == "hdbscan" else f"grouping_{method}")
+
+    def groups_path(self, method: str) -> Path:
+        return self.grouping_dir(method) / "groups.npz"
+
+    @property
+    def features_path(self) -> Path:
+        """Instance features do not depend on the clustering method: one checkpoint."""
+        return self.out / "grouping" / "features.npz"
+
+    def save_groups(self, method: str, groups: Groups) -> None:
+        save_groups(self.groups_path(method), groups)
+
+    def load_groups(self, method: str, num_gaussians: int) -> Groups | None:
+        p = self.groups_path(method)
+        try:
+            return load_groups(p, num_gaussians)
+        except GaussDetError as e:
+            self._damaged(p, e)
+            return None
+
+    # -- view statistics -------------------------------------------------------------------
+    def views_path(self, level: str, tag: str = "") -> Path:
+        return self.out / "vasd" / f"views{tag}_{level}.npz"
+
+    def save_view_stats(self, level: str, tag: str, vs: ViewStats) -> None:
+        save_view_stats(self.views_path(level, tag), vs)
+
+    def load_view_stats(self, level: str, tag: str = "") -> ViewStats | None:
+        p = self.views_path(level, tag)
+        try:
+            return load_view_stats(p)
+        except (GaussDetError, *READ_ERRORS) as e:
+            self._damaged(p, e)
+            return None
+
+    # -- detections ------------------------------------------------------------------------
+    def detections_path(self, kind: str) -> Path:
+        return self.out / "detections" / f"{kind}.json"
+
+    @property
+    def detection_cache(self) -> Path:
+        return self.out / "detections" / "cache"
+
+    def ondemand_path(self, key: str) -> Path:
+        return self.out / "detections" / "ondemand" / f"{key}.json"
+
+    def save_detections(self, path: Path, det: Detections) -> None:
+        write_coco(path, det)
+
+    def load_detections(self, path: Path) -> Detections | None:
+        try:
+            return read_coco(path)
+        except GaussDetError as e:
+            self._damaged(path, e)
+            return None
+
+    # -- VASD ------------------------------------------------------------------------------
+    def vasd_path(self, name: str, level: str) -> Path:
+        return self.out / "vasd" / f"{name}_{level}.npz"
+
+    def save_vasd(self, name: str, vasds: dict[str, VASD]) -> None:
+        for lv, v in vasds.items():
+            save_npz(self.vasd_path(name, lv), ensemble=v.ensemble, per_k=v.per_k, ks=np.array(v.ks),
+                     prompts=np.array(json.dumps(v.prompts)))
+
+    def load_vasd(self, name: str, levels) -> dict[str, VASD] | None:
+        """The saved VASD of every level (without per-view votes), or None if any is missing."""
+        out = {}
+        for lv in levels:
+            p = self.vasd_path(name, lv)
+            if not p.is_file():
+                return None
+            try:
+                z = np.load(p)
+                out[lv] = VASD(lv, json.loads(str(z["prompts"])), tuple(int(k) for k in z["ks"]), z["per_k"],
+                               z["ensemble"], None)
+            except READ_ERRORS as e:
+                self._damaged(p, e)
+                return None
+        return out
+
+    # -- kNN graph -------------------------------------------------------------------------
+    @property
+    def knn_path(self) -> Path:
+        return self.out / "query" / "knn.npz"
+
+    def save_knn(self, index: NeighborIndex) -> None:
+        save_npz(self.knn_path, idx=index.idx, dist2=index.dist2, rev_ptr=index.rev_ptr, rev_idx=index.rev_idx,
+                 median_nn=np.array(index.median_nn))
+
+    def load_knn(self, num_gaussians: int) -> NeighborIndex | None:
+        p = self.knn_path
+        try:
+            z = np.load(p)
+            index = NeighborIndex(z["idx"], z["dist2"], z["rev_ptr"], z["rev_idx"], float(z["median_nn"]))
+            if index.idx.shape[0] != num_gaussians or len(index.rev_ptr) != num_gaussians + 1:
+                raise ValueError(f"covers {index.idx.shape[0]} Gaussians, the scene has {num_gaussians}")
+            return index
+        except READ_ERRORS as e:
+            self._damaged(p, e)
+            return None
+
+    # -- answers ---------------------------------------------------------------------------
+    def filename(self, text: str) -> str:
+        """The file stem of a query (``query_filename``), recorded in OUT/queries.json."""
+        stem = query_filename(text)
+        names = self._query_names()
+        if names.get(text) != stem:
+            names[text] = stem
+            write_json(self.out / "queries.json", names)
+        return stem
+
+    def _query_names(self) -> dict[str, str]:
+        if self._names is None:
+            p = self.out / "queries.json"
+            try:
+                d = json.loads(p.read_text()) if p.is_file() else {}
+                self._names = {str(k): str(v) for k, v in d.items()} if isinstance(d, dict) else {}
+            except (OSError, ValueError):
+                self._names = {}
+        return self._names
+
+    def save_scores(self, text: str, scores: np.ndarray) -> Path:
+        p = self.out / "scores" / f"{self.filename(text)}.npy"
+        save_npy(p, scores)
+        return p
+
+    def save_segment(self, text: str, gaussians: GaussianModel) -> Path:
+        p = self.out / "segments" / f"{self.filename(text)}.ply"
+        write_ply(p, gaussians)
+        return p
+
+    def mask_path(self, view: str, text: str, root: Path | None = None) -> Path:
+        return (root or self.out / "masks") / view / f"{self.filename(text)}.png"
+
+    def save_mask(self, view: str, text: str, mask: np.ndarray, root: Path | None = None) -> None:
+        save_png(self.mask_path(view, text, root), (mask * 255).astype(np.uint8))
+
+    def save_overlay(self, text: str, view: str, image: np.ndarray) -> None:
+        save_png(self.out / "overlays" / self.filename(text) / f"{view}.png", image)

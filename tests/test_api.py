@@ -1,0 +1,101 @@
+"""The Python API, in-process: the README's example, in-memory scenes, configs."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gaussdet
+from gaussdet.config import RunConfig
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.write import write_scene
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("api_scene")
+    write_scene(make_scene("tiny", seed=5), out, progress=False)
+    return out
+
+
+def test_readme_python_example_runs(scene_dir, tmp_path, monkeypatch):
+    """The README's Python section, executed as written (on the tiny synthetic scene)."""
+    block = re.search(r"## Python API.*?```python\n(.*?)```", README.read_text(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    ns = {"SCENE": str(scene_dir)}
+    exec(compile(block.replace('"output/garden"', "SCENE"), "README.md", "exec"), ns)
+    sel = ns["sel"]
+    assert isinstance(sel, gaussdet.Selection) and sel.gaussians.dtype == bool and sel.gaussians.any()
+    assert (tmp_path / "vase.ply").is_file()
+    mask = ns["mask"]
+    assert mask.dtype == bool and mask.shape == (ns["scene"].cameras[0].height, ns["scene"].cameras[0].width)
+
+
+def test_in_memory_scene_with_groups_and_detections(scene_dir, tmp_path):
+    """No files for the scene: a GaussianModel and cameras, groups and detections in memory."""
+    disk = gaussdet.open_scene(scene_dir)
+    mem = gaussdet.Scene(disk.gaussians, disk.cameras)  # no root, no PLY path
+    inst = np.load(scene_dir / "gt" / "gaussians.npz")["instance_ids"]
+    gt = json.loads((scene_dir / "gt" / "scene.json").read_text())
+    cat = gt["object_categories"][0]
+    from gaussdet.synth.sources import simulated_detections
+
+    det = simulated_detections(scene_dir, [cat], seed=0)
+    cfg = gaussdet.RunConfig(labels=[cat])
+    run = gaussdet.Pipeline(mem, cfg, tmp_path / "o", groups=np.where(inst >= 0, inst, inst.max() + 1),
+                            detections=det, progress=False, log=lambda *a: None)
+    res = run.run()
+    want = np.isin(inst, [o["instance"] for o in gt["objects"] if o["category"] == cat])
+    got = res.results[cat].selected
+    assert (got & want).sum() / (got | want).sum() > 0.5
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["scene"] is None
+    with pytest.raises(gaussdet.GaussDetError, match="given in memory"):
+        gaussdet.Pipeline.open(tmp_path / "o")
+
+
+def test_run_config_round_trips_exactly(tmp_path):
+    cfg = RunConfig(labels=("a", "b"), queries=("a",), referring=("the a on b",), views=("v1",),
+                    scene=gaussdet.SceneConfig("s", downscale=2, drop_invalid=True),
+                    masks=gaussdet.MaskConfig(source="sam", checkpoint="x.pth"),
+                    grouping=gaussdet.GroupingConfig(method="kmeans", k=9,
+                                                     features=gaussdet.FeatureConfig(iterations=7, single_level=True)),
+                    detector=gaussdet.DetectorConfig(name="qwen-openai", endpoint="http://h:1/v1", api_key="SECRET",
+                                                     timeout=5, retries=0),
+                    vasd=gaussdet.VASDConfig(ks=(20, 0), sbr=False), query=gaussdet.QueryConfig(topk=20),
+                    label_assignment="bbox", seed=3)
+    cfg.save(tmp_path / "run.json")
+    assert "SECRET" not in (tmp_path / "run.json").read_text()  # the API key is never written
+    back = RunConfig.load(tmp_path / "run.json")
+    assert back == RunConfig.from_dict(cfg.to_dict())
+    assert back.to_dict() == cfg.to_dict() and back.grouping.features.iterations == 7 and back.vasd.ks == (20, 0)
+
+
+@pytest.mark.parametrize("kw, msg", [
+    ({"labels": []}, "label space is empty"),
+    ({"labels": ["a", "a"]}, "twice"),
+    ({"labels": ["a"], "queries": ["b"]}, "not in the label space"),
+    ({"labels": ["a"], "label_assignment": "x"}, "label_assignment"),
+    ({"labels": "a;b"}, "list of texts"),
+])
+def test_run_config_validates(kw, msg):
+    with pytest.raises(gaussdet.ConfigError, match=msg):
+        RunConfig(**kw)
+
+
+@pytest.mark.parametrize("build, msg", [
+    (lambda: gaussdet.VASDConfig(ks=()), "ks must be non-empty"),
+    (lambda: gaussdet.QueryConfig(score_norm="mean"), "score_norm"),
+    (lambda: gaussdet.GroupingConfig(method="dbscan"), "unknown grouping method"),
+    (lambda: gaussdet.DetectorConfig(name="yolo-v99"), "unknown detector"),
+    (lambda: gaussdet.DetectorConfig(name="qwen-openai", timeout=0), "timeout"),
+    (lambda: gaussdet.MaskConfig(source="sam2"), "unknown mask source"),
+    (lambda: gaussdet.SceneConfig("s", downscale=0), "downscale"),
+    (lambda: RunConfig.from_dict({"labels": ["a"], "vasd": {"kz": [1]}}), "unknown option 'config.vasd.kz'"),
+])
+def test_stage_configs_validate(build, msg):
+    with pytest.raises(gaussdet.ConfigError, match=msg):
+        build()
