@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = Path(os.environ.get("GAUSSDET_FIXTURES", ROOT / ".." / "shared" / "data")).resolve()
+FIXTURES = Path(os.environ.get("GAUSSDET_FIXTURES", ROOT / "tests" / "data")).resolve()
 
 
 def machine() -> dict:

@@ -46,7 +46,14 @@ from gaussdet.vasd.stats import VASDConfig
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown for every option; the examples in the epilog kept as written."""
+    """Defaults shown for every option that has one (not for None or off switches, nor
+    where the help already says it); the examples in the epilog kept as written."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in h:
+            return h
+        return super()._get_help_string(action)
 
 
 class _Parser(argparse.ArgumentParser):

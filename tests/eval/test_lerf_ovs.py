@@ -9,16 +9,43 @@ from gaussdet.cli import main
 from gaussdet.eval import evaluate_lerf_ovs, load_lerf_labels, query_filename
 
 
-def test_real_label_files(fixtures):
-    gt = load_lerf_labels(fixtures / "lerf_ovs_labels" / "waldo_kitchen")
+def test_real_label_files(lerf_labels):
+    gt = load_lerf_labels(lerf_labels / "waldo_kitchen")
     assert set(gt) == {"frame_00053", "frame_00066"}
     f53 = gt["frame_00053"]
     assert f53["shape"] == (725, 985)
     assert f53["boxes"]["knife"].shape == (3, 4)  # three knives, one category
     assert f53["masks"]["knife"].sum() == 9503  # their union (fillPoly after int32 truncation)
-    raw = json.loads((fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00066.json").read_bytes())
+    raw = json.loads((lerf_labels / "waldo_kitchen" / "frame_00066.json").read_bytes())
     assert {type(o["iscrowd"]) for o in raw["objects"]} == {int, bool}  # mixed iscrowd parsed fine
-    assert b"\r\n" in (fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00053.json").read_bytes()
+    assert b"\r\n" in (lerf_labels / "waldo_kitchen" / "frame_00053.json").read_bytes()
+
+
+def _obj(cat, poly, iscrowd=0):
+    xs, ys = [p[0] for p in poly], [p[1] for p in poly]
+    return {"category": cat, "segmentation": [[float(x), float(y)] for x, y in poly],
+            "bbox": [min(xs), min(ys), max(xs), max(ys)], "area": 0, "group": 0, "layer": 0, "iscrowd": iscrowd,
+            "note": ""}
+
+
+@pytest.fixture
+def made_labels(tmp_path):
+    """Label files in the LeRF-OVS format (as the real ones: CRLF, one polygon per object,
+    a category with several objects, mixed iscrowd 0 / false), made here."""
+    d = tmp_path / "made_labels" / "scene"
+    d.mkdir(parents=True)
+    frames = {
+        "frame_00053": [_obj("knife", [(10, 10), (60, 10), (60, 30), (10, 30)]),
+                        _obj("knife", [(100, 50), (140, 50), (140, 90)], iscrowd=False),
+                        _obj("sake cup", [(200, 100), (260, 100), (260, 160), (200, 160)]),
+                        _obj("plate", [(30, 120), (150, 120), (150, 200), (30, 200)])],
+        "frame_00066": [_obj("plate", [(40, 40), (120, 40), (120, 100), (40, 100)]),
+                        _obj("spoon", [(150, 20), (170, 20), (170, 140), (150, 140)], iscrowd=False)],
+    }
+    for f, objs in frames.items():
+        text = json.dumps({"info": {"name": f"{f}.jpg", "width": 300, "height": 220}, "objects": objs}, indent=1)
+        (d / f"{f}.json").write_bytes(text.replace("\n", "\r\n").encode())
+    return d
 
 
 def _save(path, mask):
@@ -26,8 +53,8 @@ def _save(path, mask):
     Image.fromarray((mask * 255).astype(np.uint8)).save(path)
 
 
-def test_hand_checked_ious(tmp_path, fixtures):
-    labels = fixtures / "lerf_ovs_labels" / "waldo_kitchen"
+def test_hand_checked_ious(tmp_path, made_labels):
+    labels = made_labels
     gt = load_lerf_labels(labels)
     pred = tmp_path / "pred"
     cats53 = list(gt["frame_00053"]["masks"])
@@ -52,10 +79,10 @@ def test_hand_checked_ious(tmp_path, fixtures):
     assert sum("missing" in p for p in res["problems"]) == n - 3
 
 
-def test_bad_prediction_files_count_as_documented(tmp_path, fixtures):
+def test_bad_prediction_files_count_as_documented(tmp_path, made_labels):
     labels = tmp_path / "labels"
     labels.mkdir()
-    shutil.copy(fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00053.json", labels)
+    shutil.copy(made_labels / "frame_00053.json", labels)
     gt = load_lerf_labels(labels)["frame_00053"]["masks"]
     pred = tmp_path / "pred" / "frame_00053"
     pred.mkdir(parents=True)
@@ -72,11 +99,11 @@ def test_bad_prediction_files_count_as_documented(tmp_path, fixtures):
     assert "size 10x10" in text and "unreadable" in text and "not binary" in text
 
 
-def test_multi_scene_mean_of_means_and_localization(tmp_path, fixtures):
+def test_multi_scene_mean_of_means_and_localization(tmp_path, made_labels):
     labels = tmp_path / "labels"
     for s in ("a", "b"):
         (labels / s).mkdir(parents=True)
-        shutil.copy(fixtures / "lerf_ovs_labels" / "waldo_kitchen" / "frame_00066.json", labels / s)
+        shutil.copy(made_labels / "frame_00066.json", labels / s)
     gt = load_lerf_labels(labels / "a")["frame_00066"]
     cat = list(gt["masks"])[0]
     _save(tmp_path / "pred" / "a" / "frame_00066" / f"{query_filename(cat)}.png", gt["masks"][cat])
@@ -92,9 +119,9 @@ def test_multi_scene_mean_of_means_and_localization(tmp_path, fixtures):
     assert res["scenes"]["a"]["localization_accuracy"] == pytest.approx(1 / na)
 
 
-def test_cli_json(tmp_path, fixtures, capsys):
-    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path), "--labels",
-                 str(fixtures / "lerf_ovs_labels" / "waldo_kitchen"), "--json"]) == 0
+def test_cli_json(tmp_path, made_labels, capsys):
+    (tmp_path / "pred").mkdir()
+    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path / "pred"), "--labels", str(made_labels), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["miou"] == 0.0 and res["items"]
-    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path / "none"), "--labels", str(tmp_path)]) == 2
+    assert main(["eval", "lerf-ovs", "--pred", str(tmp_path / "none"), "--labels", str(tmp_path / "nolabels")]) == 2

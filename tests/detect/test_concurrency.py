@@ -1,0 +1,71 @@
+"""`gaussdet detect --detector qwen-openai --concurrency N` keeps N requests in flight
+through the CLI (cache misses handed to detect_many in batches)."""
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+
+from gaussdet.cli import main
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.write import write_scene
+
+LATENCY = 0.3
+
+
+class _Slow(BaseHTTPRequestHandler):
+    lock = threading.Lock()
+    in_flight = 0
+    peak = 0
+    total = 0
+
+    def do_POST(self):
+        self.rfile.read(int(self.headers["Content-Length"]))
+        cls = type(self)
+        with cls.lock:
+            cls.in_flight += 1
+            cls.total += 1
+            cls.peak = max(cls.peak, cls.in_flight)
+        time.sleep(LATENCY)
+        with cls.lock:
+            cls.in_flight -= 1
+        out = json.dumps({"choices": [{"message": {"content": '[{"bbox_2d": [1, 1, 20, 20]}]'}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Length", str(len(out)))
+        self.end_headers()
+        self.wfile.write(out)
+
+    def log_message(self, *a):
+        pass
+
+
+@pytest.fixture
+def server():
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Slow)
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    _Slow.in_flight = _Slow.peak = _Slow.total = 0
+    yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
+    srv.shutdown()
+
+
+def test_detect_keeps_requests_in_flight(server, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    write_scene(make_scene("tiny", seed=5), scene, progress=False)
+    n_views = len(json.loads((scene / "cameras.json").read_text()))
+    t = time.perf_counter()
+    assert main(["detect", str(scene), "--detector", "qwen-openai", "--endpoint", server, "--concurrency", "8",
+                 "--prompts", "vase", "--out", str(tmp_path / "d.json")]) == 0
+    dt = time.perf_counter() - t
+    assert _Slow.total == n_views and _Slow.peak == 8
+    serial = n_views * LATENCY
+    assert dt < serial / 3, (dt, serial)  # 8 in flight: about n/8 rounds of one latency each
+    d = json.loads((tmp_path / "d.json").read_text())
+    assert len(d["annotations"]) == n_views
+    # a rerun is served from the cache: no request at all
+    _Slow.total = 0
+    assert main(["detect", str(scene), "--detector", "qwen-openai", "--endpoint", server, "--concurrency", "8",
+                 "--prompts", "vase", "--out", str(tmp_path / "d.json")]) == 0
+    assert _Slow.total == 0
