@@ -1,17 +1,26 @@
-"""Public rendering functions (torch backend; CPU or CUDA tensors).
+"""Public rendering functions (CPU or CUDA tensors).
 
 All functions render one camera. Tensors may be float32 or float64 (the output has the
 input dtype); everything runs without autograd except where stated.
+
+Backends, one set of rules (gsplat 1.5.3's classic compositing): ``"numba"`` (compiled,
+multi-threaded CPU kernels; the default for CPU tensors), ``"torch"`` (vectorised tensor
+code, CPU or CUDA: the reference, checked against a per-pixel oracle), ``"gsplat"`` (CUDA
+tensors, plain renders). ``backend="auto"`` picks gsplat for CUDA tensors when installed,
+else torch on CUDA, and numba on the CPU.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 from torch import Tensor
 
-from gaussdet.render import gsplat_backend
+from gaussdet.render import _numba, gsplat_backend
 from gaussdet.render._project import Projection, project
 from gaussdet.render._raster import build_rows, composite, tiles_to_image
 
@@ -69,7 +78,7 @@ def rasterize(
     far_plane: float = 1e10,
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
-    tile_size: int = 8,
+    tile_size: int | None = None,
     backend: str = "auto",
 ) -> RenderOutput:
     """Render one view with gsplat's classic compositing.
@@ -86,10 +95,13 @@ def rasterize(
         width, height: image size.
         background: [D] added as T_final * background.
         alpha_max: alpha clamp (0.99 as INRIA and gsplat >= 1.6; 0.999 for gsplat <= 1.5.3).
-        backend: "torch", "gsplat" (CUDA tensors, gsplat 1.5.3: alpha clamp 0.999) or
-            "auto" (gsplat for CUDA tensors when it is installed, else torch).
+        tile_size: screen tile side (default 16 for numba, 8 for torch); it changes
+            speed only, never a pixel.
+        backend: "numba" (CPU), "torch", "gsplat" (CUDA tensors, gsplat 1.5.3: alpha
+            clamp 0.999) or "auto" (see the module docstring).
     """
     _check(means, quats, scales, opacities, colors)
+    _check_backend(backend, means)
     if backend == "gsplat" or (backend == "auto" and means.is_cuda):
         if backend == "gsplat" or gsplat_backend.available():
             if render_depth:
@@ -100,6 +112,9 @@ def rasterize(
             return RenderOutput(c, a, None, m2, r, d, wmax, wsum)
     with torch.no_grad():
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
+        if _use_numba(backend, means):
+            return _rasterize_numba(proj, colors, width, height, tile_size or 16, alpha_max, background, render_depth)
+        tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size)
         feats = colors
         if render_depth:
@@ -135,8 +150,9 @@ def isolated_group_weights(
     far_plane: float = 1e10,
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
-    tile_size: int = 8,
+    tile_size: int | None = None,
     min_weight: float = 0.0,
+    backend: str = "auto",
 ) -> GroupWeights:
     """Per-Gaussian weights as if every instance group were rendered alone, in one pass.
 
@@ -151,17 +167,24 @@ def isolated_group_weights(
             a pixel stops once its transmittance falls to it, which ends deep rows early.
             ``max_weight`` is exact wherever it exceeds ``min_weight`` and at most
             ``min_weight`` elsewhere; ``sum_weight`` is then a lower bound. 0 = exact.
+        backend: "numba" (CPU), "torch" (CPU or CUDA) or "auto" (numba for CPU tensors,
+            torch for CUDA tensors: one pass with rows = (tile, group), never a per-group loop).
         (others as :func:`rasterize`)
     Returns:
         :class:`GroupWeights` with max_weight [N], sum_weight [N].
     """
     _check(means, quats, scales, opacities, None)
+    _check_backend(backend, means, allow_gsplat=False)
     if group_ids.shape != opacities.shape:
         raise ValueError(f"group_ids has shape {tuple(group_ids.shape)}, expected {tuple(opacities.shape)}")
     with torch.no_grad():
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         g = group_ids.long()
         g = torch.where(g < 0, g.max().clamp_min(0) + 1, g) if len(g) else g
+        if _use_numba(backend, means):
+            wmax, wsum = _isolated_numba(proj, g, width, height, tile_size or 16, alpha_max, min_weight)
+            return GroupWeights(wmax, wsum, proj.means2d, proj.radii, proj.depths)
+        tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size, group_ids=g)
         comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=False, t_stop=min_weight)
         return GroupWeights(comp.max_weight, comp.sum_weight, proj.means2d, proj.radii, proj.depths)
@@ -181,7 +204,7 @@ def pixel_weights(
     far_plane: float = 1e10,
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
-    tile_size: int = 8,
+    tile_size: int | None = None,
 ) -> Tensor:
     """The blending weights of one view as a sparse matrix.
 
@@ -197,6 +220,7 @@ def pixel_weights(
     n = means.shape[0]
     with torch.no_grad():
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
+        tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size)
         comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=True, collect_pixels=True)
         if comp.pix_index:
@@ -225,3 +249,82 @@ def _check(means, quats, scales, opacities, colors) -> None:
             raise ValueError(f"{name} must be {list(shape)}, got {tuple(t.shape)}")
     if colors is not None and (colors.ndim != 2 or colors.shape[0] != n):
         raise ValueError(f"colors must be [N, D], got {tuple(colors.shape)}")
+
+
+BACKENDS = ("auto", "numba", "torch", "gsplat")
+CPU_BACKEND_ENV = "GAUSSDET_CPU_BACKEND"
+
+
+def _check_backend(backend: str, means: Tensor, allow_gsplat: bool = True) -> None:
+    if backend not in BACKENDS or (backend == "gsplat" and not allow_gsplat):
+        raise ValueError(f"unknown backend '{backend}' (auto, numba, torch{', gsplat' if allow_gsplat else ''})")
+    if backend == "numba" and means.is_cuda:
+        raise ValueError("the numba backend renders CPU tensors; use backend='torch' or 'gsplat' for CUDA")
+
+
+def _use_numba(backend: str, means: Tensor) -> bool:
+    """On CPU tensors "auto" means numba, unless $GAUSSDET_CPU_BACKEND=torch (the reference)."""
+    if backend == "auto" and not means.is_cuda:
+        choice = os.environ.get(CPU_BACKEND_ENV, "numba")
+        if choice not in ("numba", "torch"):
+            raise ValueError(f"${CPU_BACKEND_ENV} must be 'numba' or 'torch', got '{choice}'")
+        return choice == "numba"
+    return backend == "numba"
+
+
+def _tiles(proj: Projection, width: int, height: int, ts: int):
+    """Per-Gaussian tile ranges and the depth order of the Gaussians that touch a tile."""
+    tw, th = (width + ts - 1) // ts, (height + ts - 1) // ts
+    m, e = proj.means2d.double(), proj.extent.double()
+    x0 = torch.floor((m[:, 0] - e[:, 0]) / ts).clamp(0, tw).long()
+    x1 = torch.ceil((m[:, 0] + e[:, 0]) / ts).clamp(0, tw).long()
+    y0 = torch.floor((m[:, 1] - e[:, 1]) / ts).clamp(0, th).long()
+    y1 = torch.ceil((m[:, 1] + e[:, 1]) / ts).clamp(0, th).long()
+    ok = proj.visible & (x1 > x0) & (y1 > y0)
+    order = torch.argsort(proj.depths, stable=True)  # equal depths keep index order, as gsplat's radix sort
+    order = order[ok[order]]
+    start, ids = _numba.bin_tiles(order.numpy(), x0.numpy(), x1.numpy(), y0.numpy(), y1.numpy(), tw, tw * th)
+    return start, ids, tw, th
+
+
+def _params(proj: Projection):
+    """(mean x, mean y, conic a, b, c, opacity, box half-width, half-height), float64 [N] each."""
+    f = lambda t: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)  # noqa: E731
+    return (f(proj.means2d[:, 0]), f(proj.means2d[:, 1]), f(proj.conics[:, 0]), f(proj.conics[:, 1]),
+            f(proj.conics[:, 2]), f(proj.opacities), f(proj.extent[:, 0]), f(proj.extent[:, 1]))
+
+
+def _rasterize_numba(proj: Projection, colors, width, height, ts, alpha_max, background, render_depth) -> RenderOutput:
+    dt = proj.means2d.dtype
+    n = proj.means2d.shape[0]
+    start, ids, tw, th = _tiles(proj, width, height, ts)
+    parts = [] if colors is None else [colors.detach().to(torch.float64)]
+    if render_depth:
+        parts.append(proj.depths.to(torch.float64)[:, None])
+    feats = torch.cat(parts, 1).numpy() if parts else np.zeros((n, 0))
+    img, T, wmax, wsum = _numba.composite(start, ids, _numba.tile_order(tw * th), *_params(proj),
+                                          np.ascontiguousarray(feats), width, height, tw, ts, float(alpha_max),
+                                          numba.get_num_threads())
+    img_t = torch.from_numpy(img)
+    T_t = torch.from_numpy(T)
+    out_c = out_d = None
+    if render_depth:
+        out_d = img_t[..., -1].to(dt)
+        img_t = img_t[..., :-1]
+    if colors is not None:
+        out_c = img_t
+        if background is not None:
+            out_c = out_c + T_t[..., None] * background.to(torch.float64)
+        out_c = out_c.to(dt)
+    return RenderOutput(out_c, (1.0 - T_t).to(dt), out_d, proj.means2d, proj.radii, proj.depths,
+                        torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum.sum(0)).to(dt))
+
+
+def _isolated_numba(proj: Projection, g: Tensor, width, height, ts, alpha_max, t_stop):
+    dt = proj.means2d.dtype
+    start, ids, tw, th = _tiles(proj, width, height, ts)
+    ng = int(g.max()) + 1 if len(g) else 1
+    wmax, wsum = _numba.isolated(start, ids, _numba.tile_order(tw * th), *_params(proj),
+                                 np.ascontiguousarray(g.numpy(), dtype=np.int32), ng, width, height, tw, ts,
+                                 float(alpha_max), float(t_stop), numba.get_num_threads())
+    return torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum.sum(0)).to(dt)

@@ -8,6 +8,13 @@ from gaussdet.render.rasterize import _project
 from tests.render import oracle
 
 
+@pytest.fixture(autouse=True, params=["numba", "torch"])
+def cpu_backend(request, monkeypatch):
+    """Every test here runs on both CPU backends: the compiled kernel and the torch reference."""
+    monkeypatch.setenv("GAUSSDET_CPU_BACKEND", request.param)
+    return request.param
+
+
 def random_scene(seed, n=120, W=32, H=32, dense=False):
     rng = np.random.default_rng(seed)
     spread = 0.6 if dense else 1.2  # dense: Gaussians pile up so pixels reach the T stop

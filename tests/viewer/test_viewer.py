@@ -54,7 +54,7 @@ def expected_mask(v, width, height):
     f = c0.K[1, 1] * height / c0.height
     cam = Camera("browser", c0.viewmat, intrinsics(f, f, width / 2, height / 2), width, height)
     sel = torch.as_tensor(v.selection()[:, None].astype(np.float32))
-    m = render_view(v.engine.pipeline().st, cam, features=sel).colors[..., 0].numpy() >= 0.5
+    m = render_view(v.pipe.scene_tensors, cam, features=sel).colors[..., 0].numpy() >= 0.5
     from scipy.ndimage import binary_erosion
 
     return binary_erosion(m, iterations=3), ~binary_erosion(~m, iterations=6)

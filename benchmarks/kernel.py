@@ -1,0 +1,173 @@
+"""The compiled CPU kernel (numba) against today's torch compositor, in the same run.
+
+Two scenes:
+
+* ``garden``: gsplat's garden fixture, 111,785 Gaussians, its 3 views at 648x420;
+* ``lerf``: the same points densified to 1,006,065 Gaussians in the same extent (9 jittered
+  copies at half scale), one garden camera scaled to 986x728 (a LeRF view).
+
+Per backend: seconds per view (best of ``--repeat``) of a plain RGB render, RGB + 16
+feature channels (garden) and the isolated-groups significance pass VASD uses
+(``min_weight`` 0.2) with ~200 spatial groups (k-means of the centres); peak process
+memory of one view of each, measured in a fresh process per backend. Both backends are
+checked against each other (max abs difference), so a speed-up is never bought with a
+different image. Prints one JSON object.
+
+    python benchmarks/kernel.py [--repeat 3] [--threads 2] [--parts garden,lerf]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import subprocess
+import sys
+import time
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numba
+import numpy as np
+import torch
+from sklearn.cluster import KMeans
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._common import FIXTURES, emit, machine  # noqa: E402
+from gaussdet.io.gsplat_npz import load_gsplat_test_npz  # noqa: E402
+from gaussdet.render import isolated_group_weights, rasterize  # noqa: E402
+from gaussdet.render._project import sh_to_color  # noqa: E402
+from gaussdet.render.view import SceneTensors, camera_tensors, scene_tensors  # noqa: E402
+
+BACKENDS = ("torch", "numba")
+N_GROUPS = 203
+
+
+def scene(part: str):
+    g, cams = load_gsplat_test_npz(FIXTURES / "gsplat_garden" / "test_garden.npz", seed=0)
+    st = scene_tensors(g)
+    if part == "lerf":
+        rng = np.random.default_rng(0)
+        k = 9
+        means = st.means.repeat(k, 1) + torch.as_tensor(rng.normal(0, 0.004, (len(st) * k, 3)), dtype=torch.float32)
+        st = SceneTensors(means, st.quats.repeat(k, 1), st.scales.repeat(k, 1) * 0.5, st.opacities.repeat(k),
+                          st.sh.repeat(k, 1, 1))
+        c0 = cams[0]
+        K = c0.K.copy()
+        K[0] *= 986 / c0.width  # the garden camera stretched to a LeRF view (986x728)
+        K[1] *= 728 / c0.height
+        cams = [replace(c0, K=K, width=986, height=728)]
+    sample = np.random.default_rng(0).choice(len(st), min(len(st), 20000), replace=False)
+    km = KMeans(N_GROUPS, n_init=1, random_state=0).fit(st.means.numpy()[sample])
+    groups = torch.as_tensor(km.predict(st.means.numpy()))
+    return st, cams, groups
+
+
+def views(st, cams, groups, backend, part, repeat):
+    out = {"rgb": [], "iso": []}
+    if part == "garden":
+        out["rgb_feat16"] = []
+    feats16 = torch.randn(len(st), 16, generator=torch.Generator().manual_seed(0))
+    images = {"rgb": [], "iso": []}
+    for cam in cams:
+        vm, K = camera_tensors(cam)
+        W, H = cam.width, cam.height
+        c = sh_to_color(st.sh, st.means, torch.linalg.inv(vm)[:3, 3])
+        t, r = best_of(lambda: rasterize(st.means, st.quats, st.scales, st.opacities, c, vm, K, W, H,
+                                         backend=backend), repeat)
+        out["rgb"].append(t)
+        images["rgb"].append(r.colors)
+        if part == "garden":
+            cf = torch.cat([c, feats16], 1)
+            out["rgb_feat16"].append(best_of(lambda: rasterize(st.means, st.quats, st.scales, st.opacities, cf, vm, K,
+                                                               W, H, backend=backend), repeat)[0])
+        t, iso = best_of(lambda: isolated_group_weights(st.means, st.quats, st.scales, st.opacities, groups, vm, K, W,
+                                                        H, min_weight=0.2, backend=backend), repeat)
+        out["iso"].append(t)
+        images["iso"].append(iso.max_weight)
+    return {k: float(np.mean(v)) for k, v in out.items()}, images
+
+
+def best_of(fn, repeat):
+    fn()  # warm: numba compiles (or loads its cache) on the first call
+    best, out = 1e9, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def memory_probe(part: str, backend: str) -> None:
+    """In a fresh process: resident memory with the scene loaded, and its peak (sampled
+    every 2 ms) while one RGB and one isolated view are rendered."""
+    st, cams, groups = scene(part)
+    base = _rss_mb()
+    peak = [base]
+    stop = threading.Event()
+
+    def sample():
+        while not stop.is_set():
+            peak[0] = max(peak[0], _rss_mb())
+            time.sleep(0.002)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    views(st, cams[:1], groups, backend, "lerf", 1)
+    stop.set()
+    th.join()
+    print(f"{peak[0]} {base}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--parts", default="garden,lerf")
+    ap.add_argument("--memory-probe", nargs=2, metavar=("PART", "BACKEND"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(args.threads)
+    if args.memory_probe:
+        memory_probe(*args.memory_probe)
+        return
+    report = {"benchmark": "kernel", "machine": {**machine(), "numba": numba.__version__,
+                                                 "numba_threads": numba.get_num_threads()}}
+    for part in args.parts.split(","):
+        st, cams, groups = scene(part)
+        res, imgs = {}, {}
+        for be in BACKENDS:
+            res[be], imgs[be] = views(st, cams, groups, be, part, args.repeat if part == "garden" else 1)
+        mem = {}
+        for be in BACKENDS:
+            r = subprocess.run([sys.executable, __file__, "--memory-probe", part, be, "--threads", str(args.threads)],
+                               capture_output=True, text=True, check=True)
+            peak, base = (float(x) for x in r.stdout.split())
+            mem[be] = {"peak_mb": round(peak, 1), "scene_loaded_mb": round(base, 1),
+                       "one_view_mb": round(peak - base, 1)}
+        rgb_diff = max(float((a - b).abs().max()) for a, b in zip(imgs["torch"]["rgb"], imgs["numba"]["rgb"]))
+        # isolated pass with min_weight 0.2: weights above it are exact in both, below it bounded
+        iso_diff = max(float((a - b).abs()[(a > 0.2) | (b > 0.2)].max()) for a, b in
+                       zip(imgs["torch"]["iso"], imgs["numba"]["iso"]))
+        same_valid = all(bool(((a > 0.2) == (b > 0.2)).all()) for a, b in zip(imgs["torch"]["iso"], imgs["numba"]["iso"]))
+        report[part] = {
+            "gaussians": len(st), "views": len(cams), "size": [cams[0].width, cams[0].height], "groups": N_GROUPS,
+            "seconds_per_view": {be: {k: round(v, 4) for k, v in res[be].items()} for be in BACKENDS},
+            "speedup_numba_over_torch": {k: round(res["torch"][k] / res["numba"][k], 2) for k in res["numba"]},
+            "isolated_over_plain_rgb": {be: round(res[be]["iso"] / res[be]["rgb"], 2) for be in BACKENDS},
+            "max_abs_diff_numba_vs_torch": {"rgb": rgb_diff, "isolated_weights_above_0.2": iso_diff,
+                                            "same_gaussians_above_0.2": same_valid},
+            "peak_memory_one_view": mem,
+        }
+    report["targets"] = {"speedup_numba_over_torch": 5.0, "isolated_over_plain_rgb": 1.5,
+                         "peak_memory_one_view_mb_at_1M": 3072}
+    emit(report)
+
+
+if __name__ == "__main__":
+    main()
