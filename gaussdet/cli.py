@@ -34,7 +34,7 @@ from gaussdet.io.scene import SceneConfig, open_scene
 from gaussdet.labelmap import build_label_map, label_map_image
 from gaussdet.masks import load_masks
 from gaussdet.masks.importer import import_language_features
-from gaussdet.pipeline import Pipeline, build_detector, write_masks
+from gaussdet.pipeline import Pipeline, build_detector, resolve_device, write_masks
 from gaussdet.query.score import QueryConfig
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import render_view, scene_tensors, to_uint8
@@ -252,9 +252,10 @@ def cmd_group(args) -> int:
 
 
 def _detector_config(args, **files) -> DetectorConfig:
+    device = None if args.device in (None, "auto") else args.device  # the model's device follows the run's
     return DetectorConfig(name=args.detector, model=args.model, endpoint=args.endpoint, api_key=args.api_key,
                           threshold=args.threshold, text_threshold=args.text_threshold, nms_iou=args.nms_iou,
-                          device=args.device, concurrency=args.concurrency, max_new_tokens=args.max_new_tokens,
+                          device=device, concurrency=args.concurrency, max_new_tokens=args.max_new_tokens,
                           timeout=args.timeout, retries=args.retries, batch_size=args.batch_size, **files)
 
 
@@ -264,6 +265,7 @@ def cmd_detect(args) -> int:
         raise GaussDetError("no prompts (give --prompts \"a;b;c\" or --prompts-file)")
     if not args.detector:
         raise GaussDetError(f"give --detector ({', '.join(available_detectors())})")
+    resolve_device(args.device)  # a missing CUDA device is one line, before any model loads
     dcfg = _detector_config(args)
     scene = open_scene(_scene_config(args))
     det_obj = build_detector(dcfg, scene, args.seed)
@@ -309,7 +311,7 @@ def run_config(args) -> RunConfig:
         detector=_detector_config(args, detections=args.detections, referring_detections=args.referring_detections),
         vasd=VASDConfig(sbr=not args.no_sbr, occlusion_aware=args.occlusion_aware, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
-        label_assignment=args.assign, seed=args.seed)
+        label_assignment=args.assign, seed=args.seed, device=args.device)
 
 
 def cmd_run(args) -> int:
@@ -326,7 +328,7 @@ def cmd_run(args) -> int:
 
 def cmd_query(args) -> int:
     pipe = Pipeline.open(args.out, query_overrides={"select_threshold": args.threshold} if args.threshold is not None
-                         else None)
+                         else None, device=args.device)
     results = {}
     for text in args.text:
         t = time.perf_counter()
@@ -347,7 +349,8 @@ def cmd_query(args) -> int:
 def cmd_view(args) -> int:
     from gaussdet.viewer import GaussDetViewer  # viser is an optional extra
 
-    GaussDetViewer(args.out, host=args.host, port=args.port, max_splats=args.max_splats).serve_forever()
+    GaussDetViewer(args.out, host=args.host, port=args.port, max_splats=args.max_splats,
+                   device=args.device).serve_forever()
     return 0
 
 
@@ -365,7 +368,8 @@ def _det_opts(p):
     p.add_argument("--threshold", type=float, help="score threshold (default: the backend's)")
     p.add_argument("--text-threshold", type=float, help="Grounding DINO text threshold (default: 0.25)")
     p.add_argument("--nms-iou", type=float, help="class-wise NMS IoU (default: the backend's)")
-    p.add_argument("--device", help="torch device for the model, e.g. cuda:0 (default: the backend's choice)")
+    p.add_argument("--device", default="auto",
+                   help="where to compute: auto (CUDA when present), cpu or cuda[:N]; the detector model too")
     p.add_argument("--concurrency", type=int, help="qwen-openai: requests in flight (default: 8)")
     p.add_argument("--max-new-tokens", type=int, help="Qwen2.5-VL reply length (default: 512)")
     p.add_argument("--timeout", type=float, default=60.0, help="qwen-openai: seconds per request")
@@ -487,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("text", nargs="+", help="queries")
     p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default: 0.5)")
     p.add_argument("--segments", action="store_true", help="write segments/<query>.ply")
+    p.add_argument("--device", help="auto, cpu or cuda[:N] (default: the run's)")
     p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
     p.set_defaults(func=cmd_query)
 
@@ -495,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (loopback only by default)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--max-splats", type=int, default=1_000_000, help="subsample above this many Gaussians")
+    p.add_argument("--device", help="auto, cpu or cuda[:N] (default: the run's)")
     p.set_defaults(func=cmd_view)
 
     p = _sub(sub, "eval", "score predictions with the LeRF-OVS, Ref-LeRF or ScanNet protocol",

@@ -13,7 +13,9 @@ and how every stage is done:
   files),
 * ``vasd``: :class:`~gaussdet.vasd.stats.VASDConfig` (view filtering, top-K ensemble, SBR),
 * ``query``: :class:`~gaussdet.query.score.QueryConfig` (thresholds, normalisation, filter),
-* ``label_assignment``: ``"vasd"`` (the paper) or ``"bbox"`` (the GaussDet + bbox baseline).
+* ``label_assignment``: ``"vasd"`` (the paper) or ``"bbox"`` (the GaussDet + bbox baseline);
+* ``device``: where rendering, the isolated-groups pass and VASD's view statistics run
+  (``auto``: CUDA when present). Instance-feature training and clustering stay on the CPU.
 
 Every config checks its values when built and says what is wrong in a
 :class:`~gaussdet.errors.ConfigError`. ``to_dict``/``from_dict`` round-trip exactly
@@ -128,8 +130,11 @@ class RunConfig:
     query: QueryConfig = field(default_factory=QueryConfig)
     label_assignment: str = "vasd"
     seed: int = 0
+    device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
 
     def __post_init__(self):
+        if not isinstance(self.device, str) or not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
+            raise ConfigError(f"device must be auto, cpu or cuda[:N], got '{self.device}'")
         for name in ("labels", "queries", "referring", "views"):
             v = getattr(self, name)
             if v is None:

@@ -88,8 +88,9 @@ class Selection:
         """[H, W] bool mask of the selection in ``camera`` (a Camera or a camera name),
         rendered with the full scene so occluders count."""
         cam = self.pipeline.scene.camera(camera) if isinstance(camera, str) else camera
-        sel = torch.as_tensor(self.gaussians.astype(np.float32))[:, None]
-        img = render_view(self.pipeline.scene_tensors, cam, features=sel).colors.numpy()
+        st = self.pipeline.scene_tensors
+        sel = torch.as_tensor(self.gaussians.astype(np.float32), device=st.means.device)[:, None]
+        img = render_view(st, cam, features=sel).colors.cpu().numpy()
         return img[..., 0] >= threshold
 
 
@@ -115,6 +116,7 @@ class Pipeline:
         self.store = out if isinstance(out, RunStore) else RunStore(out, log)
         self.progress = progress
         self.log = log
+        self.device = resolve_device(self.config.device)
         self.timings: dict[str, float] = {}
         self._tensors: SceneTensors | None = None
         self._groups = _as_groups(groups, len(scene.gaussians)) if groups is not None else None
@@ -132,11 +134,15 @@ class Pipeline:
             self.store.save_config(self.config, {"boxes dropped on load": dropped} if dropped else None)
 
     @classmethod
-    def open(cls, out, scene: Scene | None = None, query_overrides: dict | None = None, **kw) -> "Pipeline":
+    def open(cls, out, scene: Scene | None = None, query_overrides: dict | None = None, device: str | None = None,
+             **kw) -> "Pipeline":
         """The pipeline of a processed OUT folder, its scene opened again from run.json
-        (or given), for answering queries. ``query_overrides``: QueryConfig fields."""
+        (or given), for answering queries. ``query_overrides``: QueryConfig fields;
+        ``device``: where to compute now (default: the run's)."""
         store = out if isinstance(out, RunStore) else RunStore(out, kw.get("log", print))
         cfg = store.load_config()
+        if device is not None:
+            cfg = replace(cfg, device=device)
         if query_overrides:
             cfg = replace(cfg, query=replace(cfg.query, **query_overrides))
         if scene is None:
@@ -154,7 +160,7 @@ class Pipeline:
     def scene_tensors(self) -> SceneTensors:
         """The scene's activated parameters as tensors (converted once)."""
         if self._tensors is None:
-            self._tensors = scene_tensors(self.scene.gaussians)
+            self._tensors = scene_tensors(self.scene.gaussians, device=self.device)
         return self._tensors
 
     def _time(self, name, t0):
@@ -497,10 +503,12 @@ class Pipeline:
         queries = list(results)
         if not queries:
             return
-        sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32))
+        st = self.scene_tensors
+        sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32),
+                              device=st.means.device)
         for vi, name in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not self.progress)):
             cam = self.scene.camera(name)
-            img = render_view(self.scene_tensors, cam, features=sel).colors.numpy()
+            img = render_view(st, cam, features=sel).colors.cpu().numpy()
             rgb = None
             if overlays and vi < OVERLAY_VIEWS:
                 try:
@@ -543,6 +551,18 @@ def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress:
         return write_sam_masks(scene, out_dir, checkpoint=cfg.checkpoint, model_type=cfg.model_type,
                                device=cfg.device, progress=progress)
     raise GaussDetError("no mask source given (sam, classical or simulated)")
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto``: the first CUDA device when there is one, else the CPU; ``cuda`` without
+    one is a one-line error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise GaussDetError(f"--device {device}: no CUDA device here (torch {torch.__version__}, "
+                            f"cuda available: no); use --device cpu or auto")
+    return dev
 
 
 def build_detector(cfg: DetectorConfig, scene: Scene, seed: int = 0) -> Detector:

@@ -99,3 +99,22 @@ def test_run_config_validates(kw, msg):
 def test_stage_configs_validate(build, msg):
     with pytest.raises(gaussdet.ConfigError, match=msg):
         build()
+
+
+def test_device_auto_is_the_cpu_here_and_cpu_runs(scene_dir, tmp_path):
+    import torch
+
+    from gaussdet.pipeline import resolve_device
+
+    assert resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    inst = np.load(scene_dir / "gt" / "gaussians.npz")["instance_ids"]
+    gt = json.loads((scene_dir / "gt" / "scene.json").read_text())
+    cfg = gaussdet.RunConfig(labels=gt["object_categories"], detector=gaussdet.DetectorConfig(name="simulated"),
+                             views=(gt["eval_frames"][0],), device="cpu")
+    run = gaussdet.Pipeline(gaussdet.open_scene(scene_dir), cfg, tmp_path / "o", groups=np.maximum(inst, 0),
+                            progress=False, log=lambda *a: None)
+    assert run.scene_tensors.means.device.type == "cpu"
+    res = run.run()
+    assert json.loads((tmp_path / "o" / "run.json").read_text())["device"] == "cpu"
+    assert any(r.selected.any() for r in res.results.values())

@@ -327,11 +327,18 @@ def test_hostile_label_names_map_to_safe_unique_files(base, tmp_path, capsys):
     (["run", "SCENE", "--out", "O", "--labels", "vase", "--mask-source", "sam"], "SAM needs --checkpoint"),
     (["detect", "SCENE", "--detector", "qwen-openai", "--endpoint", "ftp://x", "--prompts", "a", "--out", "O/d.json"],
      "not an http(s) URL"),
+    (["run", "SCENE", "--out", "O", "--labels", "vase", "--groups", "IDS", "--detector", "simulated",
+      "--device", "cuda"], "no CUDA device here"),
+    (["run", "SCENE", "--out", "O", "--labels", "vase", "--groups", "IDS", "--detector", "simulated",
+      "--device", "tpu"], "device must be auto, cpu or cuda"),
+    (["detect", "SCENE", "--detector", "simulated", "--prompts", "vase", "--out", "O/d.json", "--device", "cuda:1"],
+     "no CUDA device here"),
+    (["query", "OUT", "vase", "--device", "cuda"], "no CUDA device here"),
     (["detect", "SCENE", "--detector", "qwen-openai", "--endpoint", "http://127.0.0.1:9/v1", "--prompts", "a",
       "--out", "O/d.json", "--timeout", "0"], "timeout must be > 0"),
 ])
 def test_bad_arguments(base, tmp_path, capsys, argv, match):
-    sub = {"SCENE": str(base["scene"]), "O": str(tmp_path / "o"), "IDS": str(base["ids"])}
+    sub = {"SCENE": str(base["scene"]), "O": str(tmp_path / "o"), "IDS": str(base["ids"]), "OUT": str(base["out"])}
     argv = [sub.get(a, a.replace("O/", str(tmp_path / "o") + "/")) for a in argv]
     before = tree_hash(base["scene"], base["out"])
     t = time.perf_counter()

@@ -101,6 +101,16 @@ def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.n
     return [levels[0] + levels[1] + levels[2]] + levels
 
 
+def sam_import_error(e: ImportError) -> str:
+    """What to install, from what failed to import: segment-anything itself, or the
+    torchvision it imports (which must be the build paired with the installed torch)."""
+    name = (getattr(e, "name", None) or "").split(".")[0]
+    if name == "torchvision" or "torchvision" in str(e):
+        return (f"SAM (segment-anything) needs torchvision, the build paired with torch {torch.__version__}: "
+                f"see the README's install matrix ({e})")
+    return f"SAM needs the segment-anything package: pip install 'gaussdet[sam]' ({e})"
+
+
 def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: str = "vit_h", device: str | None = None,
                     progress: bool = True) -> Path:
     """Segment every image into ``OUT/<name>_s.npy`` (one file per image, atomic, resumable)."""
@@ -110,9 +120,9 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
     if not Path(checkpoint).is_file():
         raise GaussDetError("SAM checkpoint not found", checkpoint)
     try:
-        from segment_anything import SamPredictor, sam_model_registry
+        from segment_anything import SamPredictor, sam_model_registry  # optional extra
     except ImportError as e:
-        raise GaussDetError(f"SAM needs the segment-anything package: pip install 'gaussdet[sam]' ({e})") from None
+        raise GaussDetError(sam_import_error(e)) from None
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     sam = sam_model_registry[model_type](checkpoint=checkpoint).to(dev)
     pred = SamPredictor(sam)

@@ -82,9 +82,9 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
     G = int(gids.max()) + 1 if (gids >= 0).any() else 0
     if G == 0:
         raise GaussDetError(f"level '{level}' has no instance groups")
-    gt = torch.as_tensor(gids)
+    gt = torch.as_tensor(gids, device=st.means.device)
     sizes_g = np.bincount(gids[gids >= 0], minlength=G).astype(np.float64)
-    opaque = st.opacities.numpy() > cfg.opacity_threshold
+    opaque = st.opacities.cpu().numpy() > cfg.opacity_threshold
     out = ViewStats(level, [c.name for c in cameras], [(c.width, c.height) for c in cameras], gids,
                     [], [], [], [], np.zeros((len(cameras), G), np.float32),
                     np.full((len(cameras), G, 4), np.nan, np.float32),
@@ -92,14 +92,14 @@ def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASD
                           "significance_threshold": cfg.significance_threshold,
                           "occlusion_aware": cfg.occlusion_aware})
     for v, cam in enumerate(tqdm(cameras, desc=f"VASD: views (level {level})", unit="view", disable=not progress)):
-        vm, K = camera_tensors(cam)
+        vm, K = camera_tensors(cam, st.means.dtype, st.means.device)
         if cfg.occlusion_aware:
             r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
         else:
             # Only significances above the threshold are used, so pixels may stop there.
             r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height,
                                        min_weight=cfg.significance_threshold)
-        sig_all, m2, radii = r.max_weight.numpy(), r.means2d.numpy(), r.radii.numpy()
+        sig_all, m2, radii = r.max_weight.cpu().numpy(), r.means2d.cpu().numpy(), r.radii.cpu().numpy()
         inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
         valid = opaque & (sig_all > cfg.significance_threshold) & inside & (radii > 0).all(1) & (gids >= 0)
         idx = np.nonzero(valid)[0].astype(np.int32)

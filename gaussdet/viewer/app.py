@@ -61,14 +61,14 @@ def rotmat_wxyz(R: np.ndarray) -> np.ndarray:
 
 class GaussDetViewer:
     def __init__(self, out: str | Path, host: str = "127.0.0.1", port: int = 8080, max_splats: int = 1_000_000,
-                 log=print):
+                 log=print, device: str | None = None):
         try:
             import viser
         except ImportError:
             raise GaussDetError("the viewer needs viser: pip install 'gaussdet[viewer]'") from None
         self.log = log
         t0 = time.perf_counter()
-        self.pipe = Pipeline.open(out, log=self._status_log)
+        self.pipe = Pipeline.open(out, log=self._status_log, device=device)
         self.out = Path(out)
         if not port_free(host, port):
             raise GaussDetError(f"port {port} on {host} is in use (give another with --port)")
@@ -241,8 +241,9 @@ class GaussDetViewer:
         view = Camera("viewer", np.linalg.inv(c2w), intrinsics(f, f, w / 2, h / 2), w, h)
         img = to_uint8(render_view(self.pipe.scene_tensors, view).colors)
         if self.result is not None:
-            sel = torch.as_tensor(self.selection()[:, None].astype(np.float32))
-            m = render_view(self.pipe.scene_tensors, view, features=sel).colors[..., 0].numpy() >= 0.5
+            st = self.pipe.scene_tensors
+            sel = torch.as_tensor(self.selection()[:, None].astype(np.float32), device=st.means.device)
+            m = render_view(st, view, features=sel).colors[..., 0].cpu().numpy() >= 0.5
             img = overlay(img, m)
         path = self.out / "views" / f"view_{int(time.time())}.png"
         save_png(path, img)

@@ -35,3 +35,12 @@ def test_multimask_levels_and_layout(tmp_path):
     write_mask_file(tmp_path / "f_s.npy", layers, (h, w))
     a = np.load(tmp_path / "f_s.npy")
     assert a.shape == (4, h, w) and a[1].max() < a[2][a[2] >= 0].min() and a[3].max() == 9  # ids 0-4, 5-6, 7-8, 9
+
+
+def test_sam_import_error_names_what_is_missing():
+    from gaussdet.masks.sam import sam_import_error
+
+    e = ModuleNotFoundError("No module named 'torchvision'", name="torchvision")
+    assert "needs torchvision" in sam_import_error(e) and "install matrix" in sam_import_error(e)
+    e = ModuleNotFoundError("No module named 'segment_anything'", name="segment_anything")
+    assert "pip install 'gaussdet[sam]'" in sam_import_error(e)
