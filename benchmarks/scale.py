@@ -1,0 +1,207 @@
+"""LeRF scale: every stage of ``gaussdet run`` timed on a 1M-Gaussian scene with 200 views.
+
+The scene: gsplat's garden points densified to 1,006,065 Gaussians in the same extent
+(9 jittered copies at half scale), 200 cameras on a ring around it at 986x728 (a LeRF
+scene), three grouping levels of 100 / 300 / 600 groups (k-means of the centres), and
+simulated detections (a box around the projected centres of 12 random groups per view,
+10 labels). No image is rendered for the timing; masks are given (the paper's SAM stage
+is excluded) as label maps of the level groups rendered at the mask resolution.
+
+Each stage is run on a sample and extrapolated linearly to the whole run; the JSON says
+what each timing covered and how it was scaled (``measured``, ``scale``, ``projected_s``),
+and the peak resident memory while the stage ran. Render-bound stages are measured with
+both CPU backends in the same run: the numba kernel (the default) and today's torch
+compositor (``--baseline``, the reference), so every speed-up is a ratio measured side
+by side. Detection is excluded (it is the detector's time: see benchmarks/detect.py).
+
+    python benchmarks/scale.py [--threads 2] [--views 200] [--sample-views 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+import torch
+from sklearn.cluster import KMeans
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._common import emit, machine  # noqa: E402
+from benchmarks.kernel import scene as kernel_scene  # noqa: E402
+from gaussdet.grouping.cluster import hdbscan_labels  # noqa: E402
+from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights  # noqa: E402
+from gaussdet.io.cameras import Camera, intrinsics, look_at  # noqa: E402
+from gaussdet.io.detections import Detections, ImageDetections  # noqa: E402
+from gaussdet.masks.langsplat import MaskSet  # noqa: E402
+from gaussdet.query.knn import NeighborIndex  # noqa: E402
+from gaussdet.query.score import QueryConfig, score_query  # noqa: E402
+from gaussdet.render.view import render_label_map, render_view  # noqa: E402
+from gaussdet.vasd.stats import VASDConfig, compute_view_stats  # noqa: E402
+from gaussdet.vasd.vasd import vasd_from_stats  # noqa: E402
+
+LEVELS = {"s": 600, "m": 300, "l": 100}
+W, H = 986, 728
+MASK_SIDE = 120
+ITERATIONS = 400  # gaussdet run's default instance-feature iterations
+N_LABELS = 10
+
+
+class Peak:
+    """Peak resident memory (sampled every 5 ms) while a block runs."""
+
+    def __enter__(self):
+        self.peak = self._rss()
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *a):
+        self.seconds = time.perf_counter() - self.t0
+        self._stop.set()
+        self._th.join()
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._rss())
+            time.sleep(0.005)
+
+    @staticmethod
+    def _rss() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def ring_cameras(means: np.ndarray, n: int) -> list[Camera]:
+    c = np.median(means, 0)
+    r = float(np.percentile(np.linalg.norm(means[:, :2] - c[:2], axis=1), 60)) * 2.2
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        eye = c + np.array([r * np.cos(a), r * np.sin(a), 0.35 * r * (1 + 0.3 * np.sin(3 * a))])
+        cams.append(Camera(f"view_{i:04d}", look_at(eye, c), intrinsics(0.8 * W, 0.8 * W, W / 2, H / 2), W, H))
+    return cams
+
+
+def stage(name, measured, scale, fn, report):
+    with Peak() as p:
+        out = fn()
+    report[name] = {"measured": measured, "measured_s": round(p.seconds, 3), "scale": round(scale, 2),
+                    "projected_s": round(p.seconds * scale, 1), "peak_rss_mb": round(p.peak, 1)}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--views", type=int, default=200)
+    ap.add_argument("--sample-views", type=int, default=3)
+    ap.add_argument("--train-iterations", type=int, default=10, help="instance-feature iterations timed")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    numba.set_num_threads(args.threads)
+    t_all = time.perf_counter()
+    st, _, _ = kernel_scene("lerf")
+    n = len(st)
+    means = st.means.numpy()
+    cams = ring_cameras(means, args.views)
+    V, S = len(cams), args.sample_views
+    sample = [cams[i * V // S] for i in range(S)]
+    sub = np.random.default_rng(0).choice(n, 30000, replace=False)
+    levels = {lv: KMeans(k, n_init=1, random_state=0).fit(means[sub]).predict(means).astype(np.int32)
+              for lv, k in LEVELS.items()}
+    rep: dict = {}
+
+    # grouping: view weights at the mask resolution, instance-feature training, clustering
+    small = [c.scaled(MASK_SIDE / W) for c in sample]
+    maps = {}
+    for c in small:
+        lm = [render_label_map(st, c, torch.as_tensor(levels[lv]), LEVELS[lv])[0].numpy() for lv in ("s", "m", "l")]
+        maps[c.name] = np.stack([lm[1]] + lm).astype(np.int32)
+    ms = MaskSet(maps, small[0].width, small[0].height, "rendered level groups")
+    fcfg = FeatureConfig(iterations=args.train_iterations)
+    weights = stage("grouping: view weights", f"{S} views", V / S, lambda: view_weights(st, small, progress=False), rep)
+    targets, lv_names = prepare_targets(ms, small, fcfg)
+    feats = stage("grouping: instance features", f"{args.train_iterations} iterations", ITERATIONS / args.train_iterations,
+                  lambda: train_instance_features(st, weights, targets, lv_names, fcfg, progress=False)[0], rep)
+    stage("grouping: mask prototypes + assignment", f"{S} views", V / S,
+          lambda: [w.render(feats) for w in weights for _ in range(6)], rep)  # 3 levels x (prototypes, assignment)
+    protos = np.random.default_rng(0).normal(size=(V * 60, 24)).astype(np.float64)
+    protos /= np.linalg.norm(protos, axis=1, keepdims=True)
+    stage("grouping: HDBSCAN", f"{len(protos)} prototypes x 1 level", 3,
+          lambda: hdbscan_labels(protos, 5, 0.2), rep)
+
+    # VASD view statistics: one isolated-groups pass per view and level, both backends
+    cfg = VASDConfig()
+    stats = {}
+    for be in ("numba", "torch"):
+        os.environ["GAUSSDET_CPU_BACKEND"] = be
+        for lv in ("s", "m", "l"):
+            stats[be, lv] = stage(f"VASD views ({be}, level {lv})", f"{S} views", V / S,
+                                  lambda: compute_view_stats(st, sample, levels[lv], lv, cfg, progress=False), rep)
+    os.environ["GAUSSDET_CPU_BACKEND"] = "numba"
+
+    # label maps + VASD: simulated boxes around the projected centres of random groups
+    rng = np.random.default_rng(1)
+    det = Detections([f"label {i}" for i in range(N_LABELS)], {})
+    for c in sample:
+        vs = stats["numba", "m"]
+        i = vs.view_names.index(c.name)
+        boxes, labs = [], []
+        for gr in rng.choice(LEVELS["m"], 12, replace=False):
+            b = vs.boxes[i, gr]
+            if np.isfinite(b).all():
+                boxes.append(b)
+                labs.append(int(rng.integers(N_LABELS)))
+        det.images[c.name] = ImageDetections(np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labs, np.int64),
+                                             np.full(len(labs), np.nan, np.float32), W, H)
+    vasds = stage("label maps + VASD (3 levels)", f"{S} views", V / S,
+                  lambda: {lv: vasd_from_stats(stats["numba", lv], det, cfg) for lv in ("s", "m", "l")}, rep)
+    index = stage("kNN graph", "all Gaussians", 1, lambda: NeighborIndex.build(means, 16), rep)
+    ids = {lv: levels[lv] for lv in ("s", "m", "l")}
+    dists = {lv: v.ensemble for lv, v in vasds.items()}
+
+    def queries():
+        out = []
+        for q in range(N_LABELS):
+            try:
+                out.append(score_query(f"label {q}", ids, dists, 1 + q, index, QueryConfig()))
+            except Exception:  # a label no group supports: its selection is empty (as in the pipeline)
+                pass
+        return out
+
+    res = stage("queries (10)", "all 10", 1, queries, rep)
+    sel = torch.as_tensor(np.stack([r.selected for r in res] or [np.zeros(n, bool)], 1).astype(np.float32))
+    for be in ("numba", "torch"):
+        stage(f"output masks ({be}, 10 views)", "2 views", 5,
+              lambda: [render_view(st, c, features=sel, backend=be) for c in sample[:2]], rep)
+
+    def total(be):
+        return sum(v["projected_s"] for k, v in rep.items() if not ((be == "numba" and "torch" in k)
+                                                                   or (be == "torch" and "numba" in k)))
+
+    emit({
+        "benchmark": "scale",
+        "machine": {**machine(), "numba": numba.__version__},
+        "scene": {"gaussians": n, "views": V, "size": [W, H], "levels": LEVELS, "mask_side": MASK_SIDE,
+                  "labels": N_LABELS, "masks": "given (SAM excluded)", "detection": "excluded (simulated boxes)"},
+        "stages": rep,
+        "projected_run_minus_detection_s": {"numba": round(total("numba"), 1), "torch": round(total("torch"), 1)},
+        "speedup_vasd_views_numba_over_torch": round(
+            sum(rep[f"VASD views (torch, level {lv})"]["projected_s"] for lv in "sml")
+            / sum(rep[f"VASD views (numba, level {lv})"]["projected_s"] for lv in "sml"), 2),
+        "benchmark_seconds": round(time.perf_counter() - t_all, 1),
+        "targets": {"projected_run_minus_detection_s_cpu": 3600},
+    })
+
+
+if __name__ == "__main__":
+    main()
