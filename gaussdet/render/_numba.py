@@ -17,6 +17,11 @@ Gaussian, when T (1 - alpha) <= 1e-4. Arithmetic is float64 throughout.
   once its transmittance falls to ``t_stop`` (after including the Gaussian that took it
   there): later weights there are below ``t_stop``, so max weights above it are exact.
 
+The two compositing kernels are compiled with fast-math (vectorised selects and
+reductions; every value they see is finite: :func:`bin_tiles` receives only Gaussians with
+finite projected parameters and opacity >= 1/255, and ``exp`` sees a clamped argument). The
+result differs from strict IEEE order by ~1e-15.
+
 Tiles are visited in a fixed shuffled order so the threads' shares of dense and empty
 image regions even out; results do not depend on the order (each pixel is one thread's).
 """
@@ -93,7 +98,7 @@ def _row_alpha(out, gx, dy, a, b, c, o, lim, px0, px1, alpha_max):
         out[px - px0] = al if ok else 0.0
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, fastmath=True)
 def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, height, tw, ts, alpha_max, nthreads):
     """Plain compositing. feats: [N, D] float64 (D may be 0); ex, ey: [N] box half-sizes.
     Returns colors [H, W, D], T [H, W], wmax [nthreads, N], wsum [nthreads, N].
@@ -166,7 +171,7 @@ def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, he
     return colors, T_img, wmax, wsum
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, fastmath=True)
 def isolated(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, group, n_groups, width, height, tw, ts, alpha_max,
              t_stop, nthreads):
     """Isolated-groups weights. group: [N] int32 in [0, n_groups).

@@ -280,7 +280,8 @@ def _tiles(proj: Projection, width: int, height: int, ts: int):
     x1 = torch.ceil((m[:, 0] + e[:, 0]) / ts).clamp(0, tw).long()
     y0 = torch.floor((m[:, 1] - e[:, 1]) / ts).clamp(0, th).long()
     y1 = torch.ceil((m[:, 1] + e[:, 1]) / ts).clamp(0, th).long()
-    ok = proj.visible & (x1 > x0) & (y1 > y0)
+    finite = torch.isfinite(proj.conics).all(1) & torch.isfinite(proj.opacities) & torch.isfinite(m).all(1)
+    ok = proj.visible & finite & (x1 > x0) & (y1 > y0)  # the fast-math kernels see finite values only
     order = torch.argsort(proj.depths, stable=True)  # equal depths keep index order, as gsplat's radix sort
     order = order[ok[order]]
     start, ids = _numba.bin_tiles(order.numpy(), x0.numpy(), x1.numpy(), y0.numpy(), y1.numpy(), tw, tw * th)

@@ -47,6 +47,7 @@ def test_coordinate_mapping_and_smart_resize():
     assert shuffled(["a", "b", "c", "d", "e"], "f1", 0) == shuffled(["a", "b", "c", "d", "e"], "f1", 0)
 
 
+@pytest.mark.models
 def test_qwen_tiny_model_real_path():
     pytest.importorskip("transformers")
     from gaussdet.detect.qwen import QwenDetector

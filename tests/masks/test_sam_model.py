@@ -1,0 +1,79 @@
+"""SAM through the real segment-anything model path (second CI stage: needs torchvision).
+
+A tiny SAM is built from segment-anything's own configuration code (a one-block, 32-d
+image encoder; the real prompt encoder and mask decoder) with random weights shaped so
+that its masks pass LaGa's filters: the IoU head predicts 0.9 (threshold 0.7) and the
+mask logits are scaled up so masks barely move between the +-1 stability thresholds
+(stability ~1, threshold 0.85). ``gaussdet masks --source sam`` then runs SamPredictor's
+point grid (4x4 here), the filters, the per-level NMS and ``masks_update`` on real masks.
+Random weights give large masks (half the image or more) whose boxes nearly coincide, so
+box NMS keeps one per level and view: distinct local masks need trained weights.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+import torch
+
+from gaussdet.cli import main
+from gaussdet.io.scene import load_scene
+from gaussdet.masks import load_masks
+from gaussdet.masks import sam as sam_source
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.write import write_scene
+
+pytestmark = pytest.mark.models
+
+
+def tiny_sam():
+    from segment_anything.build_sam import _build_sam
+
+    torch.manual_seed(0)
+    sam = _build_sam(encoder_embed_dim=32, encoder_depth=1, encoder_num_heads=2, encoder_global_attn_indexes=[0])
+    dec = sam.mask_decoder
+    with torch.no_grad():
+        last = dec.iou_prediction_head.layers[-1]
+        last.weight.zero_()
+        last.bias.fill_(0.9)  # predicted IoU 0.9 for every mask
+        for mlp in dec.output_hypernetworks_mlps:
+            mlp.layers[-1].weight.mul_(400.0)  # large logits: stable masks
+        # a stronger positional encoding of the point prompts: masks depend on where the point is
+        sam.prompt_encoder.pe_layer.positional_encoding_gaussian_matrix.mul_(8.0)
+    return sam.eval()
+
+
+def test_sam_masks_through_the_cli(tmp_path, monkeypatch):
+    pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
+    sa = pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
+    scene = tmp_path / "scene"
+    write_scene(make_scene("tiny", seed=5), scene, progress=False)
+    cams_file = scene / "cameras.json"  # four views are enough to run every step
+    cams_file.write_text(json.dumps(json.loads(cams_file.read_text())[:4]))
+    ckpt = tmp_path / "tiny_sam.pth"
+    torch.save(tiny_sam().state_dict(), ckpt)
+
+    def build(checkpoint=None):
+        sam = tiny_sam()
+        sam.load_state_dict(torch.load(checkpoint))
+        return sam
+
+    monkeypatch.setitem(sa.sam_model_registry, "vit_b", build)
+    # A 4x4 point grid instead of LaGa's 32x32: SAM's decoder repeats the image embedding for
+    # every prompt, which on a CPU costs seconds per 64 points; every other step is the real one.
+    monkeypatch.setitem(sam_source.SETTINGS, "points_per_side", 4)
+    out = tmp_path / "masks"
+    assert main(["masks", str(scene), "--source", "sam", "--checkpoint", str(ckpt), "--model-type", "vit_b",
+                 "--out", str(out), "--device", "cpu"]) == 0
+    cams = load_scene(scene).cameras
+    ms = load_masks(out, cams, max_side=None)  # every file valid: [4, H, W] local ids
+    counts = {lv: [int(ms.maps[c.name][i].max()) + 1 for c in cams] for i, lv in enumerate(("default", "s", "m", "l"))}
+    # masks passed the filters at every level, in every view
+    assert all(min(v) >= 1 for v in counts.values()), counts
+    # resumable: a second run keeps the files
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*_s.npy")}
+    assert main(["masks", str(scene), "--source", "sam", "--checkpoint", str(ckpt), "--model-type", "vit_b",
+                 "--out", str(out)]) == 0
+    assert before == {p.name: p.stat().st_mtime_ns for p in out.glob("*_s.npy")}
+    assert np.load(next(out.glob("*_s.npy"))).shape[0] == 4
