@@ -123,6 +123,7 @@ class Pipeline:
         self._given = {"labels": detections, "referring": referring_detections}
         self._detector: Detector | None = None
         self._label_vasd: dict[str, VASD] | None = None
+        self._stats: tuple[Groups, dict[str, ViewStats]] | None = None
         self._keys: dict[str, str] = {}
         self.check()
         if record:
@@ -341,8 +342,11 @@ class Pipeline:
         return ("_occl" if c.vasd.occlusion_aware else "") + ("" if c.grouping.method == "hdbscan" else f"_{c.grouping.method}")
 
     def view_stats(self, groups: Groups | None = None) -> dict[str, ViewStats]:
-        """Per level: the valid Gaussians of every group in every view (paper 4.3)."""
+        """Per level: the valid Gaussians of every group in every view (paper 4.3); kept in
+        memory once made or read (new prompts reuse them)."""
         groups = groups if groups is not None else self.groups()
+        if self._stats is not None and self._stats[0] is groups:
+            return self._stats[1]
         vcfg = self.config.vasd
         out = {}
         tag = self._stats_tag()
@@ -359,6 +363,7 @@ class Pipeline:
                 self.store.finish(st)
                 self._time("vasd_views", t)
             out[lv] = vs
+        self._stats = (groups, out)
         return out
 
     def vasd(self, stats: dict[str, ViewStats], det: Detections) -> dict[str, VASD]:
@@ -473,6 +478,7 @@ class Pipeline:
             for s in c.referring:
                 results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1, allow_empty=True)
         self._time("queries", t)
+        self.store.fingerprints.flush()  # digests computed this run, also when every stage was reused
         return results
 
     def run(self, write_outputs: bool = True) -> RunResult:
