@@ -39,17 +39,24 @@ def stability_score(logits: np.ndarray, threshold: float = 0.0, offset: float = 
     return hi / np.maximum(lo, 1)
 
 
-def _boxes(masks: np.ndarray) -> np.ndarray:
+def mask_boxes(masks: np.ndarray) -> np.ndarray:
+    """[M, H, W] bool -> [M, 4] xyxy with inclusive max (SAM's ``batched_mask_to_box``
+    convention, so both give the same NMS); [0, 0, 0, 0] for an empty mask."""
     out = np.zeros((len(masks), 4))
-    for i, m in enumerate(masks):
-        ys, xs = np.nonzero(m)
-        if len(xs):
-            out[i] = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    if len(masks) == 0:
+        return out
+    rows, cols = masks.any(2), masks.any(1)  # [M, H], [M, W]
+    nonempty = rows.any(1)
+    h, w = masks.shape[1:]
+    out[:, 0] = np.where(nonempty, cols.argmax(1), 0)
+    out[:, 1] = np.where(nonempty, rows.argmax(1), 0)
+    out[:, 2] = np.where(nonempty, w - 1 - cols[:, ::-1].argmax(1), 0)
+    out[:, 3] = np.where(nonempty, h - 1 - rows[:, ::-1].argmax(1), 0)
     return out
 
 
-def box_nms(masks: np.ndarray, scores: np.ndarray, thr: float) -> np.ndarray:
-    return nms(_boxes(masks), scores, thr) if len(masks) else np.zeros(0, np.int64)
+def box_nms(masks: np.ndarray, scores: np.ndarray, thr: float, boxes=mask_boxes) -> np.ndarray:
+    return nms(boxes(masks), scores, thr) if len(masks) else np.zeros(0, np.int64)
 
 
 def masks_update(masks: np.ndarray, scores: np.ndarray, iou_thr=0.8, score_thr=0.7, inner_thr=0.5) -> np.ndarray:
@@ -68,33 +75,29 @@ def masks_update(masks: np.ndarray, scores: np.ndarray, iou_thr=0.8, score_thr=0
     inter = flat @ flat.T
     union = area[:, None] + area[None, :] - inter
     iou = inter / np.maximum(union, 1)
-    ratio = inter / np.maximum(area[:, None], 1)  # fraction of mask i covered by j
-    keep = np.ones(n, bool)
-    for i in range(n):
-        for j in range(i):  # j scores higher
-            if iou[i, j] > iou_thr:
-                keep[i] = False
-            if ratio[i, j] >= 0.85 and ratio[j, i] < inner_thr:
-                keep[i] = False
-            if ratio[j, i] >= 0.85 and ratio[i, j] < inner_thr:
-                keep[i] = False
+    ratio = inter / np.maximum(area[:, None], 1)  # [i, j]: fraction of mask i covered by j
+    # mask i goes when a higher-scoring mask j (j < i) overlaps it or forms a containment pair
+    drop = (iou > iou_thr) | ((ratio >= 0.85) & (ratio.T < inner_thr)) | ((ratio.T >= 0.85) & (ratio < inner_thr))
+    keep = ~np.tril(drop, k=-1).any(1)
     keep &= scores[order] >= score_thr
     if not keep.any():
         keep[: min(3, n)] = True
     return np.sort(order[keep])
 
 
-def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.ndarray) -> list[list[np.ndarray]]:
+def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.ndarray, stability=stability_score,
+                          boxes=mask_boxes) -> list[list[np.ndarray]]:
     """[P, 3, H, W] multimask outputs of P grid points -> boolean masks per layer
-    (default, s, m, l) after SAM's filters and LaGa's per-level NMS."""
+    (default, s, m, l) after SAM's filters and LaGa's per-level NMS. ``stability`` and
+    ``boxes``: the real SAM path passes segment-anything's own functions."""
     levels = []
     for k in range(3):
         m, iou, lg = masks[:, k], iou_preds[:, k], logits[:, k]
-        stab = stability_score(lg)
+        stab = stability(lg)
         ok = (iou >= SETTINGS["pred_iou_thresh"]) & (stab >= SETTINGS["stability_score_thresh"])
         ok &= m.reshape(len(m), -1).sum(1) >= SETTINGS["min_mask_region_area"]
         m, iou, stab = m[ok], iou[ok], stab[ok]
-        keep = box_nms(m, iou, SETTINGS["box_nms_thresh"])
+        keep = box_nms(m, iou, SETTINGS["box_nms_thresh"], boxes)
         m, score = m[keep], (stab * iou)[keep]
         keep = masks_update(m, score, **UPDATE)
         levels.append([m[i] for i in keep])
@@ -119,8 +122,9 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
         raise GaussDetError("SAM needs --checkpoint (e.g. sam_vit_h_4b8939.pth from the segment-anything release)")
     if not Path(checkpoint).is_file():
         raise GaussDetError("SAM checkpoint not found", checkpoint)
-    try:
-        from segment_anything import SamPredictor, sam_model_registry  # optional extra
+    try:  # optional extra
+        from segment_anything import SamPredictor, sam_model_registry
+        from segment_anything.utils.amg import batched_mask_to_box, build_point_grid, calculate_stability_score
     except ImportError as e:
         raise GaussDetError(sam_import_error(e)) from None
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -134,9 +138,7 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
             img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), 1080), Image.BILINEAR))
         h, w = img.shape[:2]
         pred.set_image(img)
-        n = SETTINGS["points_per_side"]
-        g = (np.arange(n) + 0.5) / n
-        pts = np.stack(np.meshgrid(g * w, g * h), -1).reshape(-1, 2)
+        pts = build_point_grid(SETTINGS["points_per_side"]) * np.array([w, h])  # SAM's own grid
         all_iou, all_lg = [], []
         with torch.no_grad():
             for i in range(0, len(pts), 64):
@@ -147,6 +149,10 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
                 all_lg.append(lg.cpu().numpy())
                 all_iou.append(iou.cpu().numpy())
         lg = np.concatenate(all_lg)
-        return levels_from_multimask(lg > pred.model.mask_threshold, np.concatenate(all_iou), lg), (h, w)
+        thr = pred.model.mask_threshold
+        return levels_from_multimask(
+            lg > thr, np.concatenate(all_iou), lg,
+            stability=lambda x: calculate_stability_score(torch.from_numpy(x), thr, 1.0).numpy(),
+            boxes=lambda m: batched_mask_to_box(torch.from_numpy(m)).numpy().astype(np.float64)), (h, w)
 
     return write_mask_files(scene, out_dir, segment, "SAM masks", progress)

@@ -77,3 +77,23 @@ def test_sam_masks_through_the_cli(tmp_path, monkeypatch):
                  "--out", str(out)]) == 0
     assert before == {p.name: p.stat().st_mtime_ns for p in out.glob("*_s.npy")}
     assert np.load(next(out.glob("*_s.npy"))).shape[0] == 4
+
+
+def test_numpy_post_processing_equals_segment_anything():
+    """The numpy twins used without SAM give what segment-anything's own tools give."""
+    pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
+    amg = pytest.importorskip("segment_anything.utils.amg", reason="pip install 'gaussdet[sam]'")
+    from gaussdet.masks.sam import mask_boxes, stability_score
+
+    rng = np.random.default_rng(0)
+    logits = rng.normal(0, 3, (12, 40, 50)).astype(np.float32)
+    logits[3] = -10  # an empty mask
+    ours = stability_score(logits)
+    theirs = amg.calculate_stability_score(torch.from_numpy(logits), 0.0, 1.0).numpy()
+    np.testing.assert_allclose(ours[~np.isnan(theirs)], theirs[~np.isnan(theirs)], atol=1e-6)
+    assert np.isnan(theirs[3]) and ours[3] == 0  # an empty mask: 0/0 there, 0 here; both fail the 0.85 filter
+    m = logits > 0
+    np.testing.assert_array_equal(mask_boxes(m), amg.batched_mask_to_box(torch.from_numpy(m)).numpy())
+    grid = amg.build_point_grid(4)
+    g = (np.arange(4) + 0.5) / 4
+    np.testing.assert_allclose(grid, np.stack(np.meshgrid(g, g), -1).reshape(-1, 2))

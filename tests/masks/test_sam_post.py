@@ -44,3 +44,38 @@ def test_sam_import_error_names_what_is_missing():
     assert "needs torchvision" in sam_import_error(e) and "install matrix" in sam_import_error(e)
     e = ModuleNotFoundError("No module named 'segment_anything'", name="segment_anything")
     assert "pip install 'gaussdet[sam]'" in sam_import_error(e)
+
+
+def _masks_update_loop(masks, scores, iou_thr=0.8, score_thr=0.7, inner_thr=0.5):
+    """The pair-by-pair formulation (LaGa / LangSplat), kept as the reference."""
+    n = len(masks)
+    order = np.argsort(-scores, kind="stable")
+    flat = masks[order].reshape(n, -1).astype(np.float32)
+    area = flat.sum(1)
+    inter = flat @ flat.T
+    iou = inter / np.maximum(area[:, None] + area[None, :] - inter, 1)
+    ratio = inter / np.maximum(area[:, None], 1)
+    keep = np.ones(n, bool)
+    for i in range(n):
+        for j in range(i):
+            if iou[i, j] > iou_thr or (ratio[i, j] >= 0.85 and ratio[j, i] < inner_thr) or \
+                    (ratio[j, i] >= 0.85 and ratio[i, j] < inner_thr):
+                keep[i] = False
+    keep &= scores[order] >= score_thr
+    if not keep.any():
+        keep[: min(3, n)] = True
+    return np.sort(order[keep])
+
+
+def test_vectorised_masks_update_equals_the_pairwise_loop():
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        n = int(rng.integers(1, 40))
+        masks = np.zeros((n, 32, 32), bool)
+        for i in range(n):  # rectangles of many sizes: overlaps, containments, duplicates
+            y0, x0 = rng.integers(0, 28, 2)
+            masks[i, y0 : y0 + rng.integers(2, 32), x0 : x0 + rng.integers(2, 32)] = True
+        if n > 3:
+            masks[1] = masks[0]
+        scores = rng.uniform(0.5, 1.0, n)
+        np.testing.assert_array_equal(masks_update(masks, scores), _masks_update_loop(masks, scores))
