@@ -11,6 +11,7 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import matplotlib
 import numpy as np
 
@@ -19,8 +20,9 @@ from gaussdet.contact import contact_sheet
 from gaussdet.errors import GaussDetError
 from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
 from gaussdet.io.scene import open_scene, read_image
-from gaussdet.pipeline import Pipeline, overlay
+from gaussdet.pipeline import Pipeline
 from gaussdet.synth.scene import PRESETS, make_scene
+from gaussdet.synth.sources import instance_mask
 from gaussdet.synth.write import write_scene
 from gaussdet.utils.atomic import save_png, write_json, write_text
 
@@ -69,18 +71,22 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
     frame = gt["eval_frames"][0]
     cam = pipe.scene.camera(frame)
     rgb = pipe.scene.load_image(cam)
+    inst = instance_mask(pipe.scene.root, frame)
+    cat_of = {o["instance"]: o["category"] for o in gt["objects"]}
     tiles, labels = [rgb], ["image"]
     for q in pipe.config.query_texts:
         m = read_image(pipe.store.mask_path(frame, q))[..., 0] > 127
-        tiles.append(overlay(rgb, m))
-        labels.append(q)
+        want = np.isin(inst, [i for i, c in cat_of.items() if c == q])
+        tiles.append(highlight(rgb, m, want))
+        labels.append(f"{q}: IoU {mask_iou(m, want):.2f}")
     save_png(fig / "queries.png", contact_sheet(tiles, labels, thumb_width=240))
     ref_tiles, ref_labels = [], []
     for e in [e for e in gt["referring"] if e["frame"] == frame][:8]:
         p = pipe.store.mask_path(frame, e["sentence"])
         if p.is_file():
-            ref_tiles.append(overlay(rgb, read_image(p)[..., 0] > 127))
-            ref_labels.append(e["sentence"])
+            m, want = read_image(p)[..., 0] > 127, inst == e["instance"]
+            ref_tiles.append(highlight(rgb, m, want))
+            ref_labels.append(f"{e['sentence']}: IoU {mask_iou(m, want):.2f}")
     if ref_tiles:
         save_png(fig / "referring.png", contact_sheet(ref_tiles, ref_labels, thumb_width=240))
     vasd_plot(fig / "vasd.png", res, pipe)
@@ -96,10 +102,19 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
           "**The detector and the 2D masks are SIMULATED** from the scene's ground truth (noisy boxes with misses, "
           "false positives and class confusion; SAM-like masks with over- and under-segmentation). These numbers "
           "measure GaussDet's 3D lifting on synthetic data, not a real detector on real scenes.", "",
-          "## Segmentation quality", "", "| variant | LeRF-OVS mIoU | Ref-LeRF mIoU | Ref-LeRF (ReferSplat-compatible) |",
+          "## Segmentation quality", "",
+          "**SBR** (Semantic Background Regulariser, paper section 6.2) keeps the detector's background votes in "
+          "every group's VASD: a group made mostly of table, floor or floaters then scores as background instead of "
+          "being forced onto a label, which is why removing it ('no SBR') collapses both benchmarks. **Ref-LeRF "
+          "(ReferSplat-compatible)** scores only the last sentence of each (frame, category), as ReferSplat's "
+          "evaluation ends up doing (its renderer names files by category, so later sentences overwrite earlier "
+          "ones); the plain Ref-LeRF column scores every sentence.", "", "| variant | LeRF-OVS mIoU | Ref-LeRF mIoU | Ref-LeRF (ReferSplat-compatible) |",
           "|---|---|---|---|"]
     md += [f"| {names.get(k, k)} | {a:.3f} | {b:.3f} | {c:.3f} |" for k, a, b, c in rows]
-    md += ["", "## Queries on one view", "", "![queries](figures/queries.png)", ""]
+    md += ["", "## Queries on one view", "",
+           "The selection keeps the image's own colours with a yellow outline; everything else is dimmed; the "
+           "ground truth is outlined in cyan. Titles give each mask's IoU with the ground truth in this view.", "",
+           "![queries](figures/queries.png)", ""]
     if ref_tiles:
         md += ["## Referring expressions (zero-shot)", "", "![referring](figures/referring.png)", ""]
     md += ["## VASD of some instance groups (level m)", "", "![vasd](figures/vasd.png)", "",
@@ -123,6 +138,8 @@ def vasd_plot(path: Path, res, pipe, n_groups: int = 6) -> None:
     backgrounds = [g for g in np.argsort(-sizes) if g not in objects][:2]
     top = list(objects) + backgrounds
     names = ["background"] + v.prompts
+    inst = np.load(pipe.scene.root / "gt" / "gaussians.npz")["instance_ids"]
+    cat_of = {o["instance"]: o["category"] for o in json.loads((pipe.scene.root / "gt" / "scene.json").read_text())["objects"]}
     fig, axes = plt.subplots(2, (len(top) + 1) // 2, figsize=(4 * ((len(top) + 1) // 2), 6), squeeze=False)
     for ax, g in zip(axes.flat, top):
         d = v.ensemble[g]
@@ -130,9 +147,37 @@ def vasd_plot(path: Path, res, pipe, n_groups: int = 6) -> None:
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
         ax.set_ylim(0, 1)
-        ax.set_title(f"group {g} ({sizes[g]} Gaussians)", fontsize=9)
+        what, share = covered_object(inst[ids == g], cat_of)
+        ax.set_title(f"group {g}: {what} ({share:.0%} of {sizes[g]} Gaussians)", fontsize=9)
     for ax in list(axes.flat)[len(top):]:
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def highlight(rgb: np.ndarray, pred: np.ndarray, truth: np.ndarray | None = None) -> np.ndarray:
+    """The selection in its own colours (visible whatever its colour), outlined in yellow;
+    the rest dimmed; the ground truth outlined in cyan."""
+    out = rgb.astype(np.float32)
+    out[~pred] = 0.3 * out[~pred] + 0.7 * 40.0
+    k = np.ones((3, 3), np.uint8)
+    if truth is not None:
+        out[cv2.morphologyEx(truth.astype(np.uint8), cv2.MORPH_GRADIENT, k).astype(bool)] = (0, 230, 255)
+    out[cv2.morphologyEx(pred.astype(np.uint8), cv2.MORPH_GRADIENT, k).astype(bool)] = (255, 215, 0)
+    return out.astype(np.uint8)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def covered_object(instances: np.ndarray, category_of: dict) -> tuple[str, float]:
+    """The majority ground-truth object of a group's Gaussians (synthetic scenes) and its share."""
+    if len(instances) == 0:
+        return "empty", 0.0
+    vals, counts = np.unique(instances, return_counts=True)
+    top = vals[np.argmax(counts)]
+    name = category_of.get(int(top), "background") if top >= 0 else "background"
+    return (f"{name} #{int(top)}" if top >= 0 else name), float(counts.max() / counts.sum())
