@@ -1,6 +1,9 @@
 """Small scene builders shared by tests."""
 
+import contextlib
 import json
+import threading
+from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
@@ -45,3 +48,25 @@ def write_inria_scene(root: Path, model=None, cams=None, images=True) -> Path:
 def write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(obj))
+
+
+@contextlib.contextmanager
+def serve(handler_cls):
+    """A threading HTTP server on 127.0.0.1 (any free port) for the duration of a test;
+    yields its OpenAI-style base URL (``http://127.0.0.1:PORT/v1``)."""
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), handler_cls)
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
+    finally:
+        srv.shutdown()
+
+
+def send_body(handler, body: bytes, status: int = 200) -> None:
+    """Answer a request of ``handler`` (a BaseHTTPRequestHandler) with ``body``."""
+    handler.send_response(status)
+    handler.send_header("Content-Type", "application/json")
+    handler.send_header("Content-Length", str(len(body)))
+    handler.end_headers()
+    handler.wfile.write(body)

@@ -9,9 +9,8 @@ import shutil
 import socket
 import subprocess
 import sys
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ import pytest
 from gaussdet.cli import main
 from gaussdet.synth.scene import make_scene
 from gaussdet.synth.write import write_scene
+from tests.helpers import send_body, serve
 
 
 @pytest.fixture(scope="module")
@@ -385,10 +385,7 @@ class _Reply(BaseHTTPRequestHandler):
     def do_POST(self):
         type(self).calls += 1
         self.rfile.read(int(self.headers["Content-Length"]))
-        self.send_response(type(self).status)
-        self.send_header("Content-Length", str(len(type(self).body)))
-        self.end_headers()
-        self.wfile.write(type(self).body)
+        send_body(self, type(self).body, type(self).status)
 
     def log_message(self, *a):
         pass
@@ -396,11 +393,9 @@ class _Reply(BaseHTTPRequestHandler):
 
 @pytest.fixture
 def endpoint():
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Reply)
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
     _Reply.calls = 0
-    yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
-    srv.shutdown()
+    with serve(_Reply) as url:
+        yield url
 
 
 @pytest.mark.parametrize("status, body, match, tries", [

@@ -1,7 +1,6 @@
 import json
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ from gaussdet.detect import make_detector
 from gaussdet.detect.qwen import PROMPT, map_boxes, parse_qwen_reply, qwen_prompt, shuffled, smart_resize
 from gaussdet.errors import GaussDetError
 from tests.detect import tiny_models
+from tests.helpers import send_body, serve
 
 
 def image(h=60, w=80, seed=0):
@@ -121,12 +121,7 @@ class _Handler(BaseHTTPRequestHandler):
             return
         time.sleep(type(self).delay)
         content = '```json\n[{"bbox_2d": [28, 28, 56, 84]}]\n```'
-        out = json.dumps({"choices": [{"message": {"content": content}}]}).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(out)))
-        self.end_headers()
-        self.wfile.write(out)
+        send_body(self, json.dumps({"choices": [{"message": {"content": content}}]}).encode())
 
     def log_message(self, *a):
         pass
@@ -134,13 +129,10 @@ class _Handler(BaseHTTPRequestHandler):
 
 @pytest.fixture
 def server():
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
     _Handler.calls.clear()
     _Handler.replies.clear()
-    yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
-    srv.shutdown()
+    with serve(_Handler) as url:
+        yield url
 
 
 def test_openai_endpoint_client(server):

@@ -4,13 +4,14 @@ through the CLI (cache misses handed to detect_many in batches)."""
 import json
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 
 import pytest
 
 from gaussdet.cli import main
 from gaussdet.synth.scene import make_scene
 from gaussdet.synth.write import write_scene
+from tests.helpers import send_body, serve
 
 LATENCY = 0.3
 
@@ -31,11 +32,7 @@ class _Slow(BaseHTTPRequestHandler):
         time.sleep(LATENCY)
         with cls.lock:
             cls.in_flight -= 1
-        out = json.dumps({"choices": [{"message": {"content": '[{"bbox_2d": [1, 1, 20, 20]}]'}}]}).encode()
-        self.send_response(200)
-        self.send_header("Content-Length", str(len(out)))
-        self.end_headers()
-        self.wfile.write(out)
+        send_body(self, json.dumps({"choices": [{"message": {"content": '[{"bbox_2d": [1, 1, 20, 20]}]'}}]}).encode())
 
     def log_message(self, *a):
         pass
@@ -43,12 +40,9 @@ class _Slow(BaseHTTPRequestHandler):
 
 @pytest.fixture
 def server():
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Slow)
-    srv.daemon_threads = True
-    threading.Thread(target=srv.serve_forever, daemon=True).start()
     _Slow.in_flight = _Slow.peak = _Slow.total = 0
-    yield f"http://127.0.0.1:{srv.server_address[1]}/v1"
-    srv.shutdown()
+    with serve(_Slow) as url:
+        yield url
 
 
 def test_detect_keeps_requests_in_flight(server, tmp_path, capsys):
