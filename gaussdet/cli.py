@@ -22,6 +22,7 @@ from gaussdet import eval as ev
 from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
 from gaussdet.demo import run_demo
 from gaussdet.detect import available_detectors, detect_scene
+from gaussdet.detect.base import dropped_reasons, request_bound_line
 from gaussdet.errors import GaussDetError
 from gaussdet.grouping import importers
 from gaussdet.grouping.build import GroupingConfig, build_groups, write_group_ply
@@ -269,21 +270,20 @@ def cmd_detect(args) -> int:
     dcfg = _detector_config(args)
     scene = open_scene(_scene_config(args))
     det_obj = build_detector(dcfg, scene, args.seed)
+    det_obj.check_prompts(prompts)
     if det_obj.simulated:
         print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
-        det_obj.check_prompts(prompts)
     else:
         scene.check_images()
-    if hasattr(det_obj, "time_bound"):
-        n = len(scene.cameras) * (len(prompts) if det_obj.per_prompt else 1)
-        print(f"{n} requests, {det_obj.concurrency} in flight: at most {det_obj.request_bound():.0f} s each "
-              f"({dcfg.retries + 1} tries of {dcfg.timeout:g} s), {det_obj.time_bound(n):.0f} s in all", flush=True)
+    bound = request_bound_line(det_obj, len(scene.cameras), prompts)
+    if bound:
+        print(bound, flush=True)
     cache = Path(args.cache) if args.cache else Path(args.out).with_suffix("").parent / ".gaussdet_detect_cache"
     det = detect_scene(scene, det_obj, prompts, cache, batch_size=args.batch_size)
     write_coco(args.out, det)
     n = sum(len(d) for d in det.images.values())
     dropped = det.info.get("dropped", {})
-    why = (" (" + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")") if dropped else ""
+    why = f" ({dropped_reasons(dropped)})" if dropped else ""
     print(f"wrote {n} detections on {len(det.images)} images -> {args.out} "
           f"({det.info.get('dropped_boxes', 0)} bad boxes dropped{why})")
     if args.label_maps:

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
 from gaussdet.detect import Detector, detect_scene, make_detector
+from gaussdet.detect.base import dropped_reasons, request_bound_line
 from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
 from gaussdet.grouping.groups import Groups
@@ -39,7 +40,6 @@ from gaussdet.query.score import QueryResult, score_query
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors
 from gaussdet.store import RunStore, array_digest, digest
-from gaussdet.synth.detector import SimulatedDetector
 from gaussdet.synth.sources import load_gt, simulated_masks
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
@@ -206,9 +206,8 @@ class Pipeline:
                 raise GaussDetError(f"no detector configured and no {flag} file given: cannot detect "
                                     f"{need_detector[0]} prompts")
             if c.detector.name in ("simulated", "qwen-openai"):  # cheap to build: build now
-                det_obj = self.detector()
-                if isinstance(det_obj, SimulatedDetector):
-                    det_obj.check_prompts([p for k in need_detector for p in (c.labels if k == "labels" else c.referring)])
+                self.detector().check_prompts([p for k in need_detector
+                                               for p in (c.labels if k == "labels" else c.referring)])
             else:
                 sc.check_images()
 
@@ -222,8 +221,8 @@ class Pipeline:
             self._given[kind] = read_coco(self._given_path(kind))
             dropped = self._given[kind].info.get("dropped_on_load", {})
             if dropped:
-                self.log(f"warning: {self._given_path(kind)}: dropped {sum(dropped.values())} boxes on load ("
-                         + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")")
+                self.log(f"warning: {self._given_path(kind)}: dropped {sum(dropped.values())} boxes on load "
+                         f"({dropped_reasons(dropped)})")
         return self._given[kind]
 
     # -- content keys -----------------------------------------------------------------------
@@ -306,35 +305,38 @@ class Pipeline:
         given = self._given_detections(kind)
         if given is not None:
             return given.subset(prompts)
-        det_obj = self.detector()
-        path = self.store.detections_path(kind)
-        inputs = {"cameras": self._key("cameras"), "detector": det_obj.name, "config": det_obj.config,
-                  "prompts": prompts, "from": self._key("gt") if det_obj.simulated else self._key("images")}
-        st = self.store.stage(f"detections ({kind})", path, inputs)
-        det = self.store.load_detections(path) if st.done() else None
-        if det is None:
-            det = self._detect(det_obj, prompts, kind)
-            self.store.save_detections(path, det)
-            self.store.finish(st)
-        return det
+        return self._detected(kind, self.store.detections_path(kind), prompts)
 
-    def _detect(self, det_obj: Detector, prompts: list[str], what: str) -> Detections:
+    def _detected(self, what: str, path: Path, prompts: list[str], announce: bool = False) -> Detections:
+        """The run detector's detections of ``prompts``, kept at ``path`` and reused while
+        the cameras, the images (or ground truth), the detector and the prompts are the same.
+        ``announce``: say so before detecting (prompts asked after the run)."""
+        det_obj = self.detector()
+        st = self.store.stage(f"detections ({what})", path,
+                              {"cameras": self._key("cameras"), "detector": det_obj.name, "config": det_obj.config,
+                               "prompts": prompts, "from": self._key("gt") if det_obj.simulated else self._key("images")})
+        det = self.store.load_detections(path) if st.done() else None
+        if det is not None:
+            return det
+        if announce:
+            self.log(f"detecting {what} with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
+                     f"on {len(self.scene.cameras)} views")
         if det_obj.simulated:
             self.log(f"detections ({what}): SIMULATED detector from the synthetic ground truth (not a real model)")
         else:
             self.scene.check_images()
-        if hasattr(det_obj, "time_bound"):
-            n = len(self.scene.cameras) * (len(prompts) if det_obj.per_prompt else 1)
-            self.log(f"detections ({what}): {n} requests, at most {det_obj.request_bound():.0f} s each, "
-                     f"{det_obj.time_bound(n):.0f} s in all")
+        bound = request_bound_line(det_obj, len(self.scene.cameras), prompts)
+        if bound:
+            self.log(f"detections ({what}): {bound}")
         t = time.perf_counter()
         det = detect_scene(self.scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
                            batch_size=self.config.detector.batch_size)
         dropped = det.info.get("dropped", {})
         if dropped:
-            self.log(f"detections ({what}): dropped {sum(dropped.values())} bad boxes ("
-                     + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items())) + ")")
+            self.log(f"detections ({what}): dropped {sum(dropped.values())} bad boxes ({dropped_reasons(dropped)})")
         self._time("detection", t)
+        self.store.save_detections(path, det)
+        self.store.finish(st)
         return det
 
     def _stats_tag(self) -> str:
@@ -445,19 +447,8 @@ class Pipeline:
         if not c.detector.name:
             raise GaussDetError(f"'{text}' is not in the label space and no detector is configured for this run "
                                 f"(it used detection files); rerun with --detector NAME or add it to --labels")
-        det_obj = self.detector()
         path = self.store.ondemand_path(digest([asdict(replace(c.detector, api_key=None)), text])[:16])
-        st = self.store.stage(f"detections ('{text}')", path,
-                              {"cameras": self._key("cameras"), "config": det_obj.config, "prompt": text,
-                               "from": self._key("gt") if det_obj.simulated else self._key("images")})
-        det = self.store.load_detections(path) if st.done() else None
-        if det is None:
-            self.log(f"detecting '{text}' with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
-                     f"on {len(self.scene.cameras)} views")
-            det = self._detect(det_obj, [text], f"'{text}'")
-            self.store.save_detections(path, det)
-            self.store.finish(st)
-        return det
+        return self._detected(f"'{text}'", path, [text], announce=True)
 
     def answer_queries(self, save_vasd: bool = True) -> dict[str, QueryResult]:
         """Every query and referring sentence of the config."""

@@ -43,6 +43,9 @@ class Detector:
         """image: [H, W, 3] uint8 RGB; prompts: the classes or sentences."""
         raise NotImplementedError
 
+    def check_prompts(self, prompts: list[str]) -> None:
+        """Refuse, before any work, prompts this detector cannot answer (default: any text goes)."""
+
     def detect_many(self, items: list[tuple[np.ndarray, str]], prompts: list[str]) -> list[Detected]:
         """items: (image [H, W, 3] uint8, image name) pairs; one result per item."""
         return [self.detect(img, prompts, name) for img, name in items]
@@ -84,6 +87,20 @@ def add_dropped(total: dict[str, int], more: dict[str, int]) -> dict[str, int]:
     for k, v in more.items():
         total[k] = total.get(k, 0) + int(v)
     return total
+
+
+def dropped_reasons(dropped: dict[str, int]) -> str:
+    """'3 nan, 9 outside' for a by-reason count of dropped boxes."""
+    return ", ".join(f"{v} {k}" for k, v in sorted(dropped.items()))
+
+
+def request_bound_line(detector: Detector, n_images: int, prompts: list[str]) -> str | None:
+    """The worst-case time of a detector with bounded requests (an endpoint), else None."""
+    if not hasattr(detector, "time_bound"):
+        return None
+    n = n_images * (len(prompts) if detector.per_prompt else 1)
+    return (f"{n} requests, {detector.concurrency} in flight: at most {detector.request_bound():.0f} s each "
+            f"({detector.retries + 1} tries of {detector.timeout:g} s), {detector.time_bound(n):.0f} s in all")
 
 
 def load_pretrained(title: str, model: str, load):
