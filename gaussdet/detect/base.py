@@ -17,6 +17,7 @@ import numpy as np
 
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import ImageDetections
+from gaussdet.utils.torch_pair import pair_problem
 
 
 class Detected(NamedTuple):
@@ -112,5 +113,10 @@ def load_pretrained(title: str, model: str, load):
         raise GaussDetError(f"the {title} detector needs transformers: pip install 'gaussdet[detectors]'") from None
     try:
         return load()
+    except (ImportError, RuntimeError) as e:
+        if "torchvision" not in str(e) and getattr(e, "name", None) != "torchvision":
+            raise
+        raise GaussDetError(pair_problem() or f"the {title} processor needs torchvision, the build paired with "
+                            f"your torch: see the README's install matrix ({e})") from None
     except (OSError, ValueError) as e:
         raise GaussDetError(f"cannot load {title} from '{model}' ({type(e).__name__}: {e})") from None

@@ -26,6 +26,7 @@ from PIL import Image
 from gaussdet.boxes import nms
 from gaussdet.errors import GaussDetError
 from gaussdet.masks.langsplat import write_mask_files
+from gaussdet.utils.torch_pair import pair_problem
 
 SETTINGS = dict(points_per_side=32, pred_iou_thresh=0.7, box_nms_thresh=0.7, stability_score_thresh=0.85,
                 min_mask_region_area=100)
@@ -109,8 +110,8 @@ def sam_import_error(e: ImportError) -> str:
     torchvision it imports (which must be the build paired with the installed torch)."""
     name = (getattr(e, "name", None) or "").split(".")[0]
     if name == "torchvision" or "torchvision" in str(e):
-        return (f"SAM (segment-anything) needs torchvision, the build paired with torch {torch.__version__}: "
-                f"see the README's install matrix ({e})")
+        return pair_problem() or (f"SAM (segment-anything) needs torchvision, the build paired with torch "
+                                  f"{torch.__version__}: see the README's install matrix ({e})")
     return f"SAM needs the segment-anything package: pip install 'gaussdet[sam]' ({e})"
 
 
@@ -125,7 +126,7 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
     try:  # optional extra
         from segment_anything import SamPredictor, sam_model_registry
         from segment_anything.utils.amg import batched_mask_to_box, build_point_grid, calculate_stability_score
-    except ImportError as e:
+    except (ImportError, RuntimeError) as e:  # RuntimeError: a torchvision built for another torch
         raise GaussDetError(sam_import_error(e)) from None
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     sam = sam_model_registry[model_type](checkpoint=checkpoint).to(dev)
