@@ -19,6 +19,7 @@ import torch
 
 from gaussdet import __version__
 from gaussdet import eval as ev
+from gaussdet.batch import BatchJob, import_ray, load_manifest, run_batch
 from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
 from gaussdet.demo import run_demo
 from gaussdet.detect import available_detectors, detect_scene
@@ -43,6 +44,7 @@ from gaussdet.store import Fingerprints, array_digest, digest
 from gaussdet.synth.scene import PRESETS, make_scene
 from gaussdet.synth.write import write_scene
 from gaussdet.utils.atomic import save_png
+from gaussdet.utils.threads import set_threads
 from gaussdet.vasd.stats import VASDConfig
 
 
@@ -316,13 +318,74 @@ def run_config(args) -> RunConfig:
 
 def cmd_run(args) -> int:
     cfg = run_config(args)
-    if not cfg.masks.path and not cfg.masks.source and not cfg.grouping.given:
-        raise GaussDetError("give --masks DIR, --mask-source sam|classical|simulated, or --groups FILE")
+    _check_run(cfg)
+    _threads(args.threads)
     res = Pipeline(open_scene(cfg.scene), cfg, args.out).run()
     print(f"answered {len(res.results)} queries -> {args.out} (scores/, segments/, masks/, overlays/)")
     for q, r in res.results.items():
         print(f"  {q}: {int(r.selected.sum())} Gaussians selected")
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()))
+    return 0
+
+
+class _ManifestParser(argparse.ArgumentParser):
+    """``gaussdet run``'s options for a manifest scene: a usage error is raised, not printed."""
+
+    def error(self, message):
+        raise GaussDetError(message)
+
+
+def _threads(n: int | None) -> None:
+    if n is not None and n < 1:
+        raise GaussDetError(f"--threads must be >= 1, got {n}")
+    set_threads(n)
+
+
+def _check_run(cfg: RunConfig) -> None:
+    if not cfg.masks.path and not cfg.masks.source and not cfg.grouping.given:
+        raise GaussDetError("give --masks DIR, --mask-source sam|classical|simulated, or --groups FILE")
+
+
+def batch_jobs(manifest: str | Path, root: str | Path) -> list[BatchJob]:
+    """The jobs of a manifest: each scene's options parsed exactly as ``gaussdet run``'s
+    (an unknown key or a bad value is one line naming the manifest and the scene)."""
+    rp = _ManifestParser(prog="gaussdet run", add_help=False, allow_abbrev=False)
+    _run_options(rp)
+    known = {o[2:].replace("-", "_") for a in rp._actions for o in a.option_strings}
+    jobs = []
+    for s in load_manifest(manifest):
+        bad = sorted(set(s.options) - known - {"scene"})
+        if bad:
+            raise GaussDetError(f"scene '{s.name}': '{bad[0]}' is not an option of gaussdet run", manifest)
+        try:
+            ns = rp.parse_args(s.run_argv(Path(root) / s.name)[1:])
+            cfg = run_config(ns)
+            _check_run(cfg)
+            if ns.threads is not None and ns.threads < 1:
+                raise GaussDetError(f"threads must be >= 1, got {ns.threads}")
+        except GaussDetError as e:
+            raise GaussDetError(f"scene '{s.name}': {e}", manifest) from None
+        jobs.append(BatchJob(s, cfg, ns.threads))
+    return jobs
+
+
+def cmd_batch(args) -> int:
+    jobs = batch_jobs(args.manifest, args.out)
+    if args.ray:
+        import_ray()  # a missing extra is one line, before any scene runs
+    summary = run_batch(jobs, args.out, args.ray, retries=args.retries, cpus_per_scene=args.cpus_per_scene)
+    failed = [r for r in summary["scenes"] if r["status"] == "failed"]
+    for r in summary["scenes"]:
+        sel = ", ".join(f"{q} {n}" for q, n in r.get("selected", {}).items())
+        print(f"  {r['name']}: {r['status']} ({r.get('seconds', 0):.1f} s)" + (f"  {sel}" if sel else "")
+              + (f"  {r['error']}" if r.get("error") else ""))
+    for k, v in summary["mean"].items():
+        print(f"  mean {k}: {v['mean']:.4f} over {v['scenes']} scenes")
+    print(f"summary -> {Path(args.out) / 'summary.json'} and summary.md")
+    if failed:
+        print(f"gaussdet: error: {len(failed)} of {len(jobs)} scenes failed: "
+              + ", ".join(r["name"] for r in failed), file=sys.stderr)
+        return 2
     return 0
 
 
@@ -376,6 +439,35 @@ def _det_opts(p):
     p.add_argument("--retries", type=int, default=2,
                    help="qwen-openai: further tries on connection errors, 429 and 5xx (with backoff)")
     p.add_argument("--batch-size", type=int, help="images handed to the detector at once (default: the backend's)")
+
+
+def _run_options(p: argparse.ArgumentParser) -> None:
+    """The options of ``gaussdet run`` (also the keys of a batch manifest's scenes)."""
+    _scene_args(p)
+    _det_opts(p)
+    p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--masks", help="folder of <view>_s.npy")
+    p.add_argument("--mask-source", choices=["sam", "classical", "simulated"], help="make the masks here")
+    p.add_argument("--checkpoint", help="SAM checkpoint (with --mask-source sam)")
+    p.add_argument("--model-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"], help="SAM model")
+    p.add_argument("--groups", help="groups.npz, .npy of group ids, or a LaGa / OpenGaussian model folder")
+    p.add_argument("--detections", help="COCO detections of the labels")
+    p.add_argument("--referring-detections", help="COCO detections whose categories are the sentences")
+    p.add_argument("--labels", required=True, help='label space "a;b;c"')
+    p.add_argument("--queries", help='queries "a;b" (default: every label)')
+    p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
+    p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
+    p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
+    p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
+    p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
+    p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
+    p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
+    p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
+    p.add_argument("--occlusion-aware", action="store_true", help="significance from the full-scene render")
+    p.add_argument("--score-norm", default="max", choices=["max", "sum"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="CPU threads (default: one per core); the same inputs, seed and "
+                                               "thread count give the same bits")
 
 
 def _sub(sub, name, help, example, **kw):
@@ -460,30 +552,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = _sub(sub, "run", "the whole pipeline on a scene: masks, groups, detections, VASD, answers",
              'gaussdet run output/garden --out out/garden --mask-source sam --checkpoint sam_vit_h_4b8939.pth '
              '--detector qwen --labels "table;vase" --referring "the pot on the left"')
-    _scene_args(p)
-    _det_opts(p)
-    p.add_argument("--out", required=True, help="output folder (resumable)")
-    p.add_argument("--masks", help="folder of <view>_s.npy")
-    p.add_argument("--mask-source", choices=["sam", "classical", "simulated"], help="make the masks here")
-    p.add_argument("--checkpoint", help="SAM checkpoint (with --mask-source sam)")
-    p.add_argument("--model-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"], help="SAM model")
-    p.add_argument("--groups", help="groups.npz, .npy of group ids, or a LaGa / OpenGaussian model folder")
-    p.add_argument("--detections", help="COCO detections of the labels")
-    p.add_argument("--referring-detections", help="COCO detections whose categories are the sentences")
-    p.add_argument("--labels", required=True, help='label space "a;b;c"')
-    p.add_argument("--queries", help='queries "a;b" (default: every label)')
-    p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
-    p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
-    p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
-    p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
-    p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
-    p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
-    p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
-    p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
-    p.add_argument("--occlusion-aware", action="store_true", help="significance from the full-scene render")
-    p.add_argument("--score-norm", default="max", choices=["max", "sum"])
-    p.add_argument("--seed", type=int, default=0)
+    _run_options(p)
     p.set_defaults(func=cmd_run)
+
+    p = _sub(sub, "batch", "many scenes from a JSON manifest, each one 'gaussdet run' into ROOT/<name> (resumable)",
+             "gaussdet batch scenes.json --out runs/ --ray local")
+    p.add_argument("manifest", help='JSON list of {"name", "scene", <run options>}, or {"defaults", "scenes"}')
+    p.add_argument("--out", required=True, help="ROOT: one folder per scene, summary.json and summary.md")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run the scenes as Ray tasks: 'local' starts Ray here, else a cluster address "
+                        "(ray://HEAD:10001); default: one after another in this process")
+    p.add_argument("--retries", type=int, default=1, help="further tries of a scene that fails")
+    p.add_argument("--cpus-per-scene", type=float, default=1.0, help="Ray CPUs each CPU scene declares")
+    p.set_defaults(func=cmd_batch)
 
     p = _sub(sub, "query", "ask a processed OUT folder (labels, referring sentences, new prompts)",
              'gaussdet query out/garden "vase" "the small pot" --segments --views DSC07956')

@@ -101,7 +101,9 @@ def _row_alpha(out, gx, dy, a, b, c, o, lim, px0, px1, alpha_max):
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, height, tw, ts, alpha_max, nthreads):
     """Plain compositing. feats: [N, D] float64 (D may be 0); ex, ey: [N] box half-sizes.
-    Returns colors [H, W, D], T [H, W], wmax [nthreads, N], wsum [nthreads, N].
+    Returns colors [H, W, D], T [H, W], wmax [nthreads, N], pair_sum [len(ids)] (each
+    (tile, Gaussian) pair's accumulated weight; :func:`sum_pairs` adds them per Gaussian in
+    a fixed order, so the sums do not depend on the number of threads).
 
     Gaussian-outer within a tile: each Gaussian, front to back, visits only the pixels of
     its box; each pixel still sums its Gaussians front to back (the same order as the
@@ -111,7 +113,7 @@ def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, he
     colors = np.zeros((height, width, D), np.float64)
     T_img = np.ones((height, width), np.float64)
     wmax = np.zeros((nthreads, n), np.float64)
-    wsum = np.zeros((nthreads, n), np.float64)
+    pair_sum = np.zeros(ids.shape[0], np.float64)
     for i in nb.prange(perm.shape[0]):
         t = perm[i]
         s, e = start[t], start[t + 1]
@@ -159,7 +161,7 @@ def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, he
             if tot > 0.0:
                 if best > wmax[tid, g]:
                     wmax[tid, g] = best
-                wsum[tid, g] += tot
+                pair_sum[k] = tot
             if left == 0:
                 break
         for py in range(y_lo, y_hi):
@@ -168,17 +170,17 @@ def composite(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, feats, width, he
                 T_img[py, px] = T[p]
                 for d in range(D):
                     colors[py, px, d] = acc[p, d]
-    return colors, T_img, wmax, wsum
+    return colors, T_img, wmax, pair_sum
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def isolated(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, group, n_groups, width, height, tw, ts, alpha_max,
              t_stop, nthreads):
     """Isolated-groups weights. group: [N] int32 in [0, n_groups).
-    Returns wmax [nthreads, N], wsum [nthreads, N]."""
+    Returns wmax [nthreads, N], pair_sum [len(ids)] (see :func:`composite`)."""
     n = mx.shape[0]
     wmax = np.zeros((nthreads, n), np.float64)
-    wsum = np.zeros((nthreads, n), np.float64)
+    pair_sum = np.zeros(ids.shape[0], np.float64)
     slot = np.full((nthreads, n_groups), -1, np.int32)  # group -> local slot, per thread
     stop = max(t_stop, 0.0)
     for i in nb.prange(perm.shape[0]):
@@ -245,10 +247,19 @@ def isolated(start, ids, perm, mx, my, ca, cb, cc, op, ex, ey, group, n_groups, 
             if tot > 0.0:
                 if best > wmax[tid, g]:
                     wmax[tid, g] = best
-                wsum[tid, g] += tot
+                pair_sum[s + k] = tot
         for j in range(nloc):
             slot[tid, members[j]] = -1
-    return wmax, wsum
+    return wmax, pair_sum
+
+
+@nb.njit(cache=True)
+def sum_pairs(ids, pair_sum, n):
+    """[N] per-Gaussian sums of the pairs' weights, in tile order whatever the threads."""
+    out = np.zeros(n, np.float64)
+    for k in range(ids.shape[0]):
+        out[ids[k]] += pair_sum[k]
+    return out
 
 
 def tile_order(n_tiles: int) -> np.ndarray:

@@ -303,7 +303,7 @@ def _rasterize_numba(proj: Projection, colors, width, height, ts, alpha_max, bac
     if render_depth:
         parts.append(proj.depths.to(torch.float64)[:, None])
     feats = torch.cat(parts, 1).numpy() if parts else np.zeros((n, 0))
-    img, T, wmax, wsum = _numba.composite(start, ids, _numba.tile_order(tw * th), *_params(proj),
+    img, T, wmax, pairs = _numba.composite(start, ids, _numba.tile_order(tw * th), *_params(proj),
                                           np.ascontiguousarray(feats), width, height, tw, ts, float(alpha_max),
                                           numba.get_num_threads())
     img_t = torch.from_numpy(img)
@@ -318,14 +318,15 @@ def _rasterize_numba(proj: Projection, colors, width, height, ts, alpha_max, bac
             out_c = out_c + T_t[..., None] * background.to(torch.float64)
         out_c = out_c.to(dt)
     return RenderOutput(out_c, (1.0 - T_t).to(dt), out_d, proj.means2d, proj.radii, proj.depths,
-                        torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum.sum(0)).to(dt))
+                        torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(_numba.sum_pairs(ids, pairs, n)).to(dt))
 
 
 def _isolated_numba(proj: Projection, g: Tensor, width, height, ts, alpha_max, t_stop):
     dt = proj.means2d.dtype
     start, ids, tw, th = _tiles(proj, width, height, ts)
     ng = int(g.max()) + 1 if len(g) else 1
-    wmax, wsum = _numba.isolated(start, ids, _numba.tile_order(tw * th), *_params(proj),
+    wmax, pairs = _numba.isolated(start, ids, _numba.tile_order(tw * th), *_params(proj),
                                  np.ascontiguousarray(g.numpy(), dtype=np.int32), ng, width, height, tw, ts,
                                  float(alpha_max), float(t_stop), numba.get_num_threads())
-    return torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum.sum(0)).to(dt)
+    wsum = _numba.sum_pairs(ids, pairs, len(g))
+    return torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum).to(dt)
