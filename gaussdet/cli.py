@@ -36,7 +36,8 @@ from gaussdet.io.scene import SceneConfig, open_scene
 from gaussdet.labelmap import build_label_map, label_map_image
 from gaussdet.masks import load_masks
 from gaussdet.masks.importer import import_language_features
-from gaussdet.pipeline import Pipeline, build_detector, resolve_device, write_masks
+from gaussdet.distributed import detect_scene_ray, write_masks_ray
+from gaussdet.pipeline import Pipeline, build_detector, check_mask_source, resolve_device, write_masks
 from gaussdet.query.score import QueryConfig
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import render_view, scene_tensors, to_uint8
@@ -216,8 +217,12 @@ def cmd_masks(args) -> int:
         load_masks(out, scene.cameras, max_side=None)  # validates every file
         print(f"imported {n} mask files from {args.import_dir} -> {out}")
         return 0
-    write_masks(scene, MaskConfig(source=args.source, checkpoint=args.checkpoint, model_type=args.model_type,
-                                  device=args.device), out)
+    cfg = MaskConfig(source=args.source, checkpoint=args.checkpoint, model_type=args.model_type, device=args.device)
+    if args.ray:
+        check_mask_source(scene, cfg)
+        write_masks_ray(scene, cfg, out, args.ray, workers=args.workers, cpus=args.cpus_per_worker)
+    else:
+        write_masks(scene, cfg, out)
     print(f"wrote masks for {len(scene.cameras)} views -> {out}")
     return 0
 
@@ -271,17 +276,25 @@ def cmd_detect(args) -> int:
     resolve_device(args.device)  # a missing CUDA device is one line, before any model loads
     dcfg = _detector_config(args)
     scene = open_scene(_scene_config(args))
-    det_obj = build_detector(dcfg, scene, args.seed)
-    det_obj.check_prompts(prompts)
-    if det_obj.simulated:
-        print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
-    else:
-        scene.check_images()
-    bound = request_bound_line(det_obj, len(scene.cameras), prompts)
-    if bound:
-        print(bound, flush=True)
     cache = Path(args.cache) if args.cache else Path(args.out).with_suffix("").parent / ".gaussdet_detect_cache"
-    det = detect_scene(scene, det_obj, prompts, cache, batch_size=args.batch_size)
+    if args.ray:  # the models load on the workers, not here
+        if dcfg.name != "simulated":
+            scene.check_images()
+        det = detect_scene_ray(scene, dcfg, prompts, cache, args.ray, workers=args.workers,
+                               cpus=args.cpus_per_worker, seed=args.seed, batch_size=args.batch_size)
+        if det.info.get("simulated"):
+            print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
+    else:
+        det_obj = build_detector(dcfg, scene, args.seed)
+        det_obj.check_prompts(prompts)
+        if det_obj.simulated:
+            print("SIMULATED detector from the synthetic ground truth (a measuring instrument, not a model)")
+        else:
+            scene.check_images()
+        bound = request_bound_line(det_obj, len(scene.cameras), prompts)
+        if bound:
+            print(bound, flush=True)
+        det = detect_scene(scene, det_obj, prompts, cache, batch_size=args.batch_size)
     write_coco(args.out, det)
     n = sum(len(d) for d in det.images.values())
     dropped = det.info.get("dropped", {})
@@ -470,6 +483,14 @@ def _run_options(p: argparse.ArgumentParser) -> None:
                                                "thread count give the same bits")
 
 
+def _ray_opts(p):
+    p.add_argument("--ray", metavar="ADDRESS", help="spread the images over a Ray actor pool: 'local' starts Ray "
+                                                    "here, else a cluster address (ray://HEAD:10001)")
+    p.add_argument("--workers", type=int, default=2, help="with --ray: actors, each loading the model once")
+    p.add_argument("--cpus-per-worker", type=float, default=1.0,
+                   help="with --ray: CPUs each actor declares (a CUDA --device declares one GPU instead)")
+
+
 def _sub(sub, name, help, example, **kw):
     return sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}", formatter_class=_Help,
                           **kw)
@@ -515,6 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="SAM checkpoint file (sam_vit_h_4b8939.pth)")
     p.add_argument("--model-type", default="vit_h", choices=["vit_h", "vit_l", "vit_b"])
     p.add_argument("--device", default=None, help="torch device for SAM (default: cuda if available)")
+    _ray_opts(p)
     p.set_defaults(func=cmd_masks)
 
     p = _sub(sub, "group", "instance groups (groups.npz) from masks, or imported",
@@ -547,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", help="cache folder (default: next to --out)")
     p.add_argument("--label-maps", help="also write coloured label maps over the images to this folder")
     p.add_argument("--seed", type=int, default=0)
+    _ray_opts(p)
     p.set_defaults(func=cmd_detect)
 
     p = _sub(sub, "run", "the whole pipeline on a scene: masks, groups, detections, VASD, answers",

@@ -117,6 +117,11 @@ def test_without_ray_installed_the_flag_is_one_line(scenes, tmp_path, monkeypatc
     assert not (tmp_path / "R").exists()
 
 
+def test_ray_is_imported_only_when_asked_for():
+    code = "import sys, gaussdet.cli, gaussdet.batch, gaussdet.distributed; assert 'ray' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
 def test_point_classes_for_the_scannet_protocol():
     import numpy as np
 
@@ -220,3 +225,36 @@ def _kill_group(p):
 def test_batch_scene_argv_keeps_numbers_and_lists():
     s = BatchScene("a", {"scene": "/x", "topk": 3, "queries": ["a", "b"], "threshold": 0.2})
     assert s.run_argv("o") == ["run", "/x", "--out", "o", "--topk", "3", "--queries", "a;b", "--threshold", "0.2"]
+
+
+def _free_port(lo=20000, hi=30000):
+    import random
+    import socket
+
+    for port in random.Random(os.getpid()).sample(range(lo, hi), 200):
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port")
+
+
+def test_batch_joins_a_running_cluster(scenes, tmp_path):
+    """`ray start --head` then `--ray ray://HEAD:PORT`, as the README's cluster example."""
+    pytest.importorskip("ray")
+    root, manifest = scenes
+    ray_bin = Path(sys.executable).with_name("ray")
+    gcs, client = _free_port(), _free_port(30000, 40000)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    subprocess.run([str(ray_bin), "start", "--head", "--port", str(gcs), "--ray-client-server-port", str(client),
+                    "--num-cpus", "2", "--include-dashboard", "false"], check=True, capture_output=True, env=env,
+                   timeout=120)
+    try:
+        r = batch(manifest, tmp_path / "R", "--ray", f"ray://127.0.0.1:{client}")
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], capture_output=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert_same_as_alone(root, tmp_path / "R")
+    assert json.loads((tmp_path / "R" / "summary.json").read_text())["engine"] == f"ray (ray://127.0.0.1:{client})"

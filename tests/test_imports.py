@@ -8,9 +8,9 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "gaussdet"
 LOWER = ("io", "render", "masks", "grouping", "detect", "vasd", "query")
 UPPER = ("gaussdet.pipeline", "gaussdet.eval", "gaussdet.cli", "gaussdet.store", "gaussdet.config", "gaussdet.demo",
-         "gaussdet.viewer")
+         "gaussdet.viewer", "gaussdet.batch", "gaussdet.distributed")
 # Imported inside functions on purpose: optional extras (and viser behind `gaussdet view`).
-OPTIONAL = {"transformers", "ultralytics", "segment_anything", "gsplat", "viser", "gaussdet.viewer"}
+OPTIONAL = {"transformers", "ultralytics", "segment_anything", "gsplat", "viser", "gaussdet.viewer", "ray"}
 
 
 def _module(p: Path) -> str:

@@ -39,6 +39,31 @@ def _save(p: Path, r: Detected) -> None:
                    "width": d.width, "height": d.height, "dropped": r.dropped}, indent=None)
 
 
+def prompt_groups(detector: Detector, prompts: list[str]) -> list[list[str]]:
+    """The prompts of one detector call: each alone (``per_prompt``) or all together."""
+    return [[p] for p in prompts] if detector.per_prompt else [list(prompts)]
+
+
+def plan(cameras, groups: list[list[str]], keys: list[str], cache_dir: Path):
+    """(results found in the cache by (group, camera name), misses as (group, camera, path))."""
+    results: dict[tuple[int, str], Detected] = {}
+    misses: list[tuple[int, object, Path]] = []
+    for gi, key in enumerate(keys):
+        for cam in cameras:
+            p = cache_dir / key / f"{cam.name}.json"
+            r = _load(p) if p.is_file() else None
+            if r is None:
+                misses.append((gi, cam, p))
+            else:
+                results[gi, cam.name] = r
+    return results, misses
+
+
+def save_entry(path: Path, r: Detected) -> None:
+    """One finished (prompt group, image) into the cache, atomically."""
+    _save(path, r)
+
+
 def detect_scene(scene, detector: Detector, prompts: list[str], cache_dir: str | Path,
                  progress: bool = True, batch_size: int | None = None) -> Detections:
     """Detections of ``prompts`` on every camera's image (cached).
@@ -49,18 +74,8 @@ def detect_scene(scene, detector: Detector, prompts: list[str], cache_dir: str |
     """
     cache_dir = Path(cache_dir)
     batch = max(1, int(batch_size or getattr(detector, "batch_size", 1) or 1))
-    groups = [[p] for p in prompts] if detector.per_prompt else [list(prompts)]
-    results: dict[tuple[int, str], Detected] = {}
-    misses: list[tuple[int, object, Path]] = []
-    for gi, grp in enumerate(groups):
-        key = detector.cache_key("\x1f".join(grp))
-        for cam in scene.cameras:
-            p = cache_dir / key / f"{cam.name}.json"
-            r = _load(p) if p.is_file() else None
-            if r is None:
-                misses.append((gi, cam, p))
-            else:
-                results[gi, cam.name] = r
+    groups = prompt_groups(detector, prompts)
+    results, misses = plan(scene.cameras, groups, [detector.cache_key("\x1f".join(g)) for g in groups], cache_dir)
     total = len(scene.cameras) * len(groups)
     with tqdm(total=total, initial=total - len(misses), desc=f"detect ({detector.name})", unit="img x prompt",
               disable=not progress) as bar:
@@ -73,10 +88,15 @@ def detect_scene(scene, detector: Detector, prompts: list[str], cache_dir: str |
                     _save(p, r)
                     results[gi, cam.name] = r
                 bar.update(len(chunk))
-    out = Detections(list(prompts), {}, {"detector": detector.name, "config": detector.config,
-                                          "simulated": detector.simulated})
+    return assemble(scene.cameras, prompts, groups, results,
+                    {"detector": detector.name, "config": detector.config, "simulated": detector.simulated})
+
+
+def assemble(cameras, prompts: list[str], groups: list[list[str]], results: dict, info: dict) -> Detections:
+    """The scene's :class:`Detections` from every (group, camera) result."""
+    out = Detections(list(prompts), {}, dict(info))
     dropped: dict[str, int] = {}
-    for cam in scene.cameras:
+    for cam in cameras:
         parts = []
         for gi, grp in enumerate(groups):
             d, drop = results[gi, cam.name]

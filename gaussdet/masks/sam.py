@@ -119,6 +119,13 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
                     progress: bool = True) -> Path:
     """Segment every image into ``OUT/<name>_s.npy`` (one file per image, atomic, resumable)."""
 
+    return write_mask_files(scene, out_dir, sam_segmenter(checkpoint, model_type, device), "SAM masks", progress)
+
+
+def sam_segmenter(checkpoint: str | None, model_type: str = "vit_h", device: str | None = None):
+    """SAM loaded once: ``segment(image [H, W, 3] uint8) -> (layers, (h, w))`` for
+    :func:`~gaussdet.masks.langsplat.write_mask_files`."""
+
     if not checkpoint:
         raise GaussDetError("SAM needs --checkpoint (e.g. sam_vit_h_4b8939.pth from the segment-anything release)")
     if not Path(checkpoint).is_file():
@@ -156,4 +163,4 @@ def write_sam_masks(scene, out_dir, checkpoint: str | None = None, model_type: s
             stability=lambda x: calculate_stability_score(torch.from_numpy(x), thr, 1.0).numpy(),
             boxes=lambda m: batched_mask_to_box(torch.from_numpy(m)).numpy().astype(np.float64)), (h, w)
 
-    return write_mask_files(scene, out_dir, segment, "SAM masks", progress)
+    return segment
