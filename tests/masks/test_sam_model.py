@@ -11,6 +11,8 @@ box NMS keeps one per level and view: distinct local masks need trained weights.
 """
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -96,3 +98,48 @@ def test_numpy_post_processing_equals_segment_anything():
     grid = amg.build_point_grid(4)
     g = (np.arange(4) + 0.5) / 4
     np.testing.assert_allclose(grid, np.stack(np.meshgrid(g, g), -1).reshape(-1, 2))
+
+
+def _patch_sam_in_worker():
+    """Runs in every Ray worker (worker_process_setup_hook): the tiny SAM and the small grid."""
+    import segment_anything
+
+    from gaussdet.masks import sam as source
+
+    def build(checkpoint=None):
+        sam = tiny_sam()
+        sam.load_state_dict(torch.load(checkpoint))
+        return sam
+
+    segment_anything.sam_model_registry["vit_b"] = build
+    source.SETTINGS["points_per_side"] = 4
+
+
+def test_sam_masks_on_a_ray_pool_equal_one_process(tmp_path, monkeypatch):
+    """`gaussdet masks --source sam --ray`: each actor loads SAM once; the files are the
+    ones a single process writes."""
+    pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
+    pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
+    ray = pytest.importorskip("ray", reason="pip install 'gaussdet[ray]'")
+    scene = tmp_path / "scene"
+    write_scene(make_scene("tiny", seed=5), scene, progress=False)
+    cams_file = scene / "cameras.json"
+    cams_file.write_text(json.dumps(json.loads(cams_file.read_text())[:4]))
+    ckpt = tmp_path / "tiny_sam.pth"
+    torch.save(tiny_sam().state_dict(), ckpt)
+    _patch_sam_in_worker()  # here too, for the one-process reference
+    args = ["masks", str(scene), "--source", "sam", "--checkpoint", str(ckpt), "--model-type", "vit_b", "--device",
+            "cpu"]
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    root = str(Path(__file__).resolve().parents[2])  # the workers import this module's hook
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"worker_process_setup_hook": _patch_sam_in_worker,
+                          "env_vars": {"PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}})
+    try:
+        assert main([*args, "--out", str(tmp_path / "ray"), "--ray", "local", "--workers", "2"]) == 0
+    finally:
+        ray.shutdown()
+    one = sorted((tmp_path / "one").glob("*_s.npy"))
+    assert len(one) == 4
+    for p in one:
+        np.testing.assert_array_equal(np.load(p), np.load(tmp_path / "ray" / p.name))
