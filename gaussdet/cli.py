@@ -12,7 +12,7 @@ import json
 import signal
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -46,6 +46,7 @@ from gaussdet.synth.scene import PRESETS, make_scene
 from gaussdet.synth.write import write_scene
 from gaussdet.utils.atomic import save_png
 from gaussdet.utils.threads import set_threads
+from gaussdet.vasd.repair import RepairConfig
 from gaussdet.vasd.stats import VASDConfig
 
 
@@ -314,7 +315,7 @@ def run_config(args) -> RunConfig:
     """The :class:`RunConfig` of ``gaussdet run``'s arguments."""
     labels = _split(args.labels)
     ks = (args.topk,) if args.topk is not None else VASDConfig().ks
-    return RunConfig(
+    cfg = RunConfig(
         labels=tuple(labels), queries=tuple(_split(args.queries)) if args.queries else None,
         referring=tuple(_split(args.referring)), views=tuple(args.views.split(",")) if args.views else None,
         scene=_scene_config(args),
@@ -324,9 +325,23 @@ def run_config(args) -> RunConfig:
                                 features=FeatureConfig(iterations=args.iterations, single_level=args.single_level,
                                                        seed=args.seed)),
         detector=_detector_config(args, detections=args.detections, referring_detections=args.referring_detections),
-        vasd=VASDConfig(sbr=not args.no_sbr, occlusion_aware=args.occlusion_aware, ks=ks),
+        vasd=VASDConfig(sbr=not args.no_sbr, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
         label_assignment=args.assign, seed=args.seed, device=args.device)
+    if args.paper:
+        cfg = cfg.paper()
+    v, q = cfg.vasd, cfg.query  # explicit choices win over the preset
+    if args.significance is not None:
+        v = replace(v, occlusion_aware=args.significance == "occlusion-aware")
+    if args.repair is not None:
+        v = replace(v, repair=RepairConfig() if args.repair else None)
+    if args.assign == "bbox":
+        v = replace(v, repair=None)  # the bbox baseline assigns whole groups
+    if args.referring_prior is not None:
+        q = replace(q, referring_prior=args.referring_prior)
+    if args.view_neighbors is not None:
+        q = replace(q, view_neighbors=args.view_neighbors)
+    return replace(cfg, vasd=v, query=q)
 
 
 def cmd_run(args) -> int:
@@ -476,7 +491,19 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
     p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
     p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
-    p.add_argument("--occlusion-aware", action="store_true", help="significance from the full-scene render")
+    p.add_argument("--paper", action="store_true",
+                   help="every choice of the paper (isolated significance, no group repair, no referring prior, one "
+                        "3D answer per sentence), to reproduce its tables; the options below still override it")
+    p.add_argument("--significance", choices=["occlusion-aware", "isolated"],
+                   help="significance from the full-scene render or from each group alone (the paper's); "
+                        "default: occlusion-aware (isolated with --paper)")
+    p.add_argument("--repair", action=argparse.BooleanOptionalAction, default=None,
+                   help="split groups whose Gaussians' label votes disagree (default: on; off with --paper)")
+    p.add_argument("--referring-prior", choices=["gate", "soft", "off"],
+                   help="a sentence's groups must score for its head category (default: gate; off with --paper)")
+    p.add_argument("--view-neighbors", type=int,
+                   help="answer view-dependent sentences ('the leftmost mug') in each view from this many nearest "
+                        "views (default: 12; 0 with --paper: one 3D answer)")
     p.add_argument("--score-norm", default="max", choices=["max", "sum"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="CPU threads (default: one per core); the same inputs, seed and "

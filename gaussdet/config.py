@@ -41,6 +41,7 @@ from gaussdet.vasd.stats import VASDConfig
 
 MASK_SOURCES = ("sam", "classical", "simulated")
 LABEL_ASSIGNMENTS = ("vasd", "bbox")
+PRESETS = ("default", "paper")
 API_KEY_ENV = "GAUSSDET_API_KEY"
 REPORT_KEY = "input_report"  # what the run found in its inputs (run.json only; not configuration)
 
@@ -131,6 +132,7 @@ class RunConfig:
     label_assignment: str = "vasd"
     seed: int = 0
     device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
+    preset: str = "default"  # "paper": built by paper() (recorded in run.json; the sub-configs say what ran)
 
     def __post_init__(self):
         if not isinstance(self.device, str) or not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
@@ -154,6 +156,8 @@ class RunConfig:
         if unknown:
             raise ConfigError(f"query '{unknown[0]}' is not in the label space (--labels); "
                               f"use 'gaussdet query' for new prompts")
+        if self.preset not in PRESETS:
+            raise ConfigError(f"preset must be {' or '.join(PRESETS)}, got '{self.preset}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:
             raise ConfigError(f"label_assignment must be 'vasd' or 'bbox', got '{self.label_assignment}'")
 
@@ -161,6 +165,12 @@ class RunConfig:
     def query_texts(self) -> tuple[str, ...]:
         """The in-vocabulary queries answered by a run (every label by default)."""
         return self.labels if self.queries is None else self.queries
+
+    def paper(self) -> "RunConfig":
+        """Every choice of the paper: isolated-groups significance, its K ensemble and
+        thresholds, groups as clustered, referring expressions answered alone, one 3D
+        answer per text. Everything else (inputs, labels, detector) kept."""
+        return replace(self, vasd=self.vasd.paper(), query=self.query.paper(), preset="paper")
 
     def with_scene(self, scene: SceneConfig | None) -> "RunConfig":
         return self if scene is None or scene == self.scene else replace(self, scene=scene)

@@ -92,8 +92,9 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
     vasd_plot(fig / "vasd.png", res, pipe)
     rows = [(k, v.get("lerf_ovs_miou", float("nan")), v.get("ref_lerf_miou", float("nan")),
              v.get("ref_lerf_miou_refersplat", float("nan"))) for k, v in table.items()]
-    names = {"gaussdet": "GaussDet (defaults)", "no-sbr": "no SBR", "topk-20": "single K = 20", "topk-0": "single K = all views",
-             "bbox": "GaussDet + bbox", "kmeans": "k-means groups", "occlusion-aware": "occlusion-aware significance",
+    names = {"gaussdet": "GaussDet (defaults: the best measured setting)", "paper": "GaussDet, the paper's setting (--paper)",
+             "repair": "paper + group repair", "no-sbr": "no SBR", "topk-20": "single K = 20", "topk-0": "single K = all views",
+             "bbox": "GaussDet + bbox", "kmeans": "k-means groups", "occlusion-aware": "paper + occlusion-aware significance",
              "sum-norm": "sum-normalised group scores"}
     md = ["# GaussDet demo report", "",
           f"Synthetic scene `{preset}` (seed {seed}): {len(pipe.scene.gaussians):,} Gaussians, "
@@ -103,6 +104,12 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
           "false positives and class confusion; SAM-like masks with over- and under-segmentation). These numbers "
           "measure GaussDet's 3D lifting on synthetic data, not a real detector on real scenes.", "",
           "## Segmentation quality", "",
+          "**Defaults and the paper.** GaussDet's defaults are the best setting measured on the project's "
+          "benchmarks, beyond the paper: occlusion-aware significance, instance groups repaired from their "
+          "Gaussians' label votes, a referring sentence's groups gated by its head category's label score, and "
+          "view-dependent sentences ('the leftmost mug') answered in each view from the views around it. "
+          "'the paper's setting (--paper)' is the paper exactly; its ablations (no SBR, single K, bbox, k-means) "
+          "depart from that setting, as in the paper.", "",
           "**SBR** (Semantic Background Regulariser, paper section 6.2) keeps the detector's background votes in "
           "every group's VASD: a group made mostly of table, floor or floaters then scores as background instead of "
           "being forced onto a label, which is why removing it ('no SBR') collapses both benchmarks. **Ref-LeRF "
@@ -131,7 +138,7 @@ def vasd_plot(path: Path, res, pipe, n_groups: int = 6) -> None:
     """Bar charts of the VASD of the largest groups (background first)."""
     lv = "m" if "m" in res.vasd else next(iter(res.vasd))
     v = res.vasd[lv]
-    ids = res.groups.levels[lv]
+    ids = res.stats[lv].group_ids  # the groups the answers used (repaired, if so)
     sizes = np.bincount(ids[ids >= 0], minlength=v.ensemble.shape[0])
     fg = 1.0 - v.ensemble[:, 0]
     objects = [g for g in np.argsort(-(fg * np.log1p(sizes))) if fg[g] > 0.3][: n_groups - 2]

@@ -36,13 +36,15 @@ from gaussdet.io.scene import Scene, open_scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
 from gaussdet.query.knn import NeighborIndex
-from gaussdet.query.score import QueryResult, score_query
+from gaussdet.query.referring import head_category, view_dependent
+from gaussdet.query.score import QueryResult, category_prior, score_query
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors
 from gaussdet.store import RunStore, array_digest, digest
 from gaussdet.synth.sources import load_gt, simulated_masks
+from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
-from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
+from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
@@ -124,6 +126,8 @@ class Pipeline:
         self._detector: Detector | None = None
         self._label_vasd: dict[str, VASD] | None = None
         self._stats: tuple[Groups, dict[str, ViewStats]] | None = None
+        self._repaired: tuple[dict, dict[str, ViewStats]] | None = None
+        self._sentence_vasd: dict[str, dict[str, VASD]] = {}
         self._keys: dict[str, str] = {}
         self.check()
         if record:
@@ -341,7 +345,7 @@ class Pipeline:
 
     def _stats_tag(self) -> str:
         c = self.config
-        return ("_occl" if c.vasd.occlusion_aware else "") + ("" if c.grouping.method == "hdbscan" else f"_{c.grouping.method}")
+        return ("" if c.vasd.occlusion_aware else "_isolated") + ("" if c.grouping.method == "hdbscan" else f"_{c.grouping.method}")
 
     def view_stats(self, groups: Groups | None = None) -> dict[str, ViewStats]:
         """Per level: the valid Gaussians of every group in every view (paper 4.3); kept in
@@ -366,6 +370,30 @@ class Pipeline:
                 self._time("vasd_views", t)
             out[lv] = vs
         self._stats = (groups, out)
+        return out
+
+    def vasd_stats(self) -> dict[str, ViewStats]:
+        """The view statistics VASD and the answers use: :meth:`view_stats`, with the
+        groups split by their Gaussians' label votes when ``config.vasd.repair`` is set
+        (beyond the paper; no new renders). Their ``group_ids`` are the groups answered."""
+        rc = self.config.vasd.repair
+        stats = self.view_stats()
+        if rc is None:
+            return stats
+        if self._repaired is not None and self._repaired[0] is stats:
+            return self._repaired[1]
+        if self.config.label_assignment == "bbox":
+            raise GaussDetError("group repair needs VASD votes; the bbox baseline assigns whole groups")
+        t = time.perf_counter()
+        det = self.detections("labels", self.config.labels)
+        means = self.scene.gaussians.means
+        out = {}
+        for lv, vs in stats.items():
+            new = split_groups(vs.group_ids, gaussian_votes(vs, det), means, rc)
+            out[lv] = repaired_stats(vs, new)
+            self.log(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
+        self._time("group_repair", t)
+        self._repaired = (stats, out)
         return out
 
     def vasd(self, stats: dict[str, ViewStats], det: Detections) -> dict[str, VASD]:
@@ -396,21 +424,26 @@ class Pipeline:
         if self._label_vasd is None:
             levels = list(self.groups().levels)
             v = self.store.load_vasd("labels", levels)
-            if v is None or any(x.prompts != list(self.config.labels) for x in v.values()):
-                v = self.vasd(self.view_stats(), self.detections("labels", self.config.labels))
+            stats = self.vasd_stats()
+            if v is None or any(x.prompts != list(self.config.labels) or x.ensemble.shape[0] != stats[lv].num_groups
+                                for lv, x in v.items()):
+                v = self.vasd(self.vasd_stats(), self.detections("labels", self.config.labels))
                 self.store.save_vasd("labels", v)
             self._label_vasd = v
         return self._label_vasd
 
     # -- answers ----------------------------------------------------------------------------
-    def score(self, text: str, vasds: dict[str, VASD], col: int, allow_empty: bool = False) -> QueryResult:
+    def score(self, text: str, vasds: dict[str, VASD], col: int, allow_empty: bool = False,
+              prior: dict[str, np.ndarray] | None = None) -> QueryResult:
         """Per-Gaussian scores of column ``col`` of ``vasds`` (supplementary B).
-        ``allow_empty``: no supporting group gives an empty answer with a warning."""
+        ``allow_empty``: no supporting group gives an empty answer with a warning;
+        ``prior``: level -> [G] weights of the groups (the referring prior)."""
         qcfg = self.config.query
         dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
         index = self.neighbor_index() if qcfg.bilateral else None
+        levels = {lv: s.group_ids for lv, s in self.vasd_stats().items()}
         try:
-            return score_query(text, self.groups().levels, dists, col, index, qcfg)
+            return score_query(text, levels, dists, col, index, qcfg, prior)
         except GaussDetError:
             if not allow_empty:
                 raise
@@ -428,7 +461,40 @@ class Pipeline:
         if text in labels:
             return self.score(text, self.label_vasd(), 1 + labels.index(text))
         det = self.prompt_detections(text)
-        return self.score(text, self.vasd(self.view_stats(), det), 1)
+        return self.score(text, self.vasd(self.vasd_stats(), det), 1, prior=self.referring_prior(text))
+
+    def view_answer(self, text: str, view: str) -> QueryResult:
+        """A view-dependent sentence as seen from ``view``: its VASD from the votes of the
+        ``config.query.view_neighbors`` views nearest ``view`` (camera position and
+        direction; the view itself first), all of them counted (beyond the paper)."""
+        m = self.config.query.view_neighbors
+        if text not in self._sentence_vasd:
+            self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
+        near = nearest_views(self.scene.cameras, self.scene.camera(view), m)
+        vcfg = self.config.vasd
+        local = {}
+        for lv, v in self._sentence_vasd[text].items():
+            d = aggregate(v.votes[near], self.vasd_stats()[lv].visibility[near], (0,), vcfg.sbr)
+            local[lv] = VASD(lv, v.prompts, (0,), d, d[0], v.votes[near])
+        return self.score(text, local, 1, allow_empty=True, prior=self.referring_prior(text))
+
+    def is_view_dependent(self, text: str) -> bool:
+        """Whether ``text``'s masks are answered per view (see :meth:`view_answer`)."""
+        return (self.config.query.view_neighbors > 0 and text not in self.config.labels
+                and view_dependent(text))
+
+    def referring_prior(self, sentence: str) -> dict[str, np.ndarray] | None:
+        """Level -> [G] weights of the groups that may answer ``sentence``: its head
+        category's label score (``config.query.referring_prior``; beyond the paper). None
+        when off or when the sentence names no label."""
+        qcfg = self.config.query
+        if qcfg.referring_prior == "off":
+            return None
+        head = head_category(sentence, self.config.labels)
+        if head is None:
+            return None
+        col = 1 + list(self.config.labels).index(head)
+        return {lv: category_prior(v.distribution(qcfg.topk), col, qcfg) for lv, v in self.label_vasd().items()}
 
     def query(self, text: str) -> Selection:
         """The Gaussians ``text`` selects (see :class:`Selection`)."""
@@ -453,8 +519,7 @@ class Pipeline:
     def answer_queries(self, save_vasd: bool = True) -> dict[str, QueryResult]:
         """Every query and referring sentence of the config."""
         c = self.config
-        groups = self.groups()
-        stats = self.view_stats(groups)
+        stats = self.vasd_stats()
         self.neighbor_index()
         det = self.detections("labels", c.labels)
         vasds = self.vasd(stats, det)
@@ -467,7 +532,8 @@ class Pipeline:
         if c.referring:
             rdet = self.detections("referring", c.referring)
             for s in c.referring:
-                results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1, allow_empty=True)
+                results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1, allow_empty=True,
+                                        prior=self.referring_prior(s))
         self._time("queries", t)
         self.store.fingerprints.flush()  # digests computed this run, also when every stage was reused
         return results
@@ -477,8 +543,7 @@ class Pipeline:
         results = self.answer_queries()
         if write_outputs:
             self.write_outputs(results)
-        groups = self.groups()
-        return RunResult(groups, self.view_stats(groups), self._label_vasd, results, self.timings)
+        return RunResult(self.groups(), self.vasd_stats(), self._label_vasd, results, self.timings)
 
     # -- outputs ----------------------------------------------------------------------------
     def write_outputs(self, results: dict[str, QueryResult], views: list[str] | None = None,
@@ -503,8 +568,13 @@ class Pipeline:
         st = self.scene_tensors
         sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32),
                               device=st.means.device)
+        local = [qi for qi, q in enumerate(queries) if self.is_view_dependent(q)]
         for vi, name in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not self.progress)):
             cam = self.scene.camera(name)
+            if local:  # view-dependent sentences: this view's own answer
+                sel = sel.clone()
+                for qi in local:
+                    sel[:, qi] = torch.as_tensor(self.view_answer(queries[qi], name).selected, device=sel.device)
             img = render_view(st, cam, features=sel).colors.cpu().numpy()
             rgb = None
             if overlays and vi < OVERLAY_VIEWS:
@@ -580,6 +650,18 @@ def _as_groups(groups, n: int) -> Groups:
     if g.num_gaussians != n:
         raise GaussDetError(f"groups cover {g.num_gaussians} Gaussians but the scene has {n}")
     return g
+
+
+def nearest_views(cameras, cam, m: int) -> np.ndarray:
+    """Indices of the ``m`` cameras nearest ``cam``: distance between centres (in units of
+    the cameras' median distance to their centroid) plus 1 - cos of the angle between the
+    viewing directions."""
+    c = np.stack([x.center for x in cameras])
+    d = np.stack([np.linalg.inv(x.viewmat)[:3, 2] for x in cameras])
+    c0, d0 = cam.center, np.linalg.inv(cam.viewmat)[:3, 2]
+    scale = float(np.median(np.linalg.norm(c - c.mean(0), axis=1))) or 1.0
+    score = np.linalg.norm(c - c0, axis=1) / scale + (1.0 - d @ d0)
+    return np.argsort(score, kind="stable")[:m]
 
 
 def overlay(rgb: np.ndarray, mask: np.ndarray, color=(255, 40, 40), alpha: float = 0.55) -> np.ndarray:

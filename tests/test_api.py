@@ -118,3 +118,25 @@ def test_device_auto_is_the_cpu_here_and_cpu_runs(scene_dir, tmp_path):
     res = run.run()
     assert json.loads((tmp_path / "o" / "run.json").read_text())["device"] == "cpu"
     assert any(r.selected.any() for r in res.results.values())
+
+
+def test_defaults_are_the_best_measured_and_paper_is_one_flag():
+    from gaussdet.cli import build_parser, run_config
+    from gaussdet.config import RunConfig
+
+    base = ["run", "scene", "--out", "o", "--labels", "a;b"]
+    d = run_config(build_parser().parse_args(base))
+    assert d.preset == "default" and d.vasd.occlusion_aware and d.vasd.repair is not None
+    assert d.query.referring_prior == "gate" and d.query.view_neighbors == 12
+    p = run_config(build_parser().parse_args([*base, "--paper"]))
+    assert p.preset == "paper" and not p.vasd.occlusion_aware and p.vasd.repair is None
+    assert p.query.referring_prior == "off" and p.query.view_neighbors == 0
+    assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds
+    mixed = run_config(build_parser().parse_args([*base, "--paper", "--repair", "--view-neighbors", "3"]))
+    assert mixed.vasd.repair is not None and mixed.query.view_neighbors == 3 and not mixed.vasd.occlusion_aware
+    off = run_config(build_parser().parse_args([*base, "--no-repair", "--significance", "isolated",
+                                                "--referring-prior", "off"]))
+    assert off.vasd.repair is None and not off.vasd.occlusion_aware and off.query.referring_prior == "off"
+    for c in (d, p, mixed, off):  # run.json keeps exactly what ran
+        assert RunConfig.from_dict(c.to_dict()) == c
+    assert RunConfig.from_dict(d.to_dict()).paper() == p.paper()

@@ -6,13 +6,14 @@ from gaussdet.demo import run_demo
 
 
 def test_demo_writes_its_report(tmp_path):
-    out = run_demo(tmp_path / "demo", preset="tiny", seed=5, variants=("gaussdet", "no-sbr"))
+    out = run_demo(tmp_path / "demo", preset="tiny", seed=5, variants=("gaussdet", "paper", "no-sbr"))
     text = (out / "report.md").read_text()
     assert "SIMULATED" in text and "SBR" in text and "ReferSplat-compatible" in text
     for f in ("queries.png", "vasd.png"):
         assert (out / "figures" / f).stat().st_size > 1000
     rep = json.loads((out / "report.json").read_text())
-    assert rep["simulated_sources"] is True and set(rep["variants"]) == {"gaussdet", "no-sbr"}
-    g = rep["variants"]["gaussdet"]
-    assert 0.5 < g["lerf_ovs_miou"] <= 1.0  # the paper's ordering on the simulated benchmark
-    assert g["lerf_ovs_miou"] > rep["variants"]["no-sbr"]["lerf_ovs_miou"]
+    assert rep["simulated_sources"] is True and set(rep["variants"]) == {"gaussdet", "paper", "no-sbr"}
+    g, paper = rep["variants"]["gaussdet"], rep["variants"]["paper"]
+    assert 0.5 < g["lerf_ovs_miou"] <= 1.0
+    assert paper["lerf_ovs_miou"] > rep["variants"]["no-sbr"]["lerf_ovs_miou"]  # the paper's ordering
+    assert "the paper's setting (--paper)" in text

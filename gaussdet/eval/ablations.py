@@ -1,12 +1,18 @@
 """GaussDet and its ablations on one processed scene, scored with the official protocols.
 
-Variants (paper, section 6 and supplementary D, plus two beyond the paper):
-``gaussdet`` (defaults), ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K
-instead of the ensemble), ``bbox`` (the "GaussDet + bbox" baseline), ``kmeans``
-(OpenGaussian-style k-means groups), ``occlusion-aware`` (significance from the full
-scene render), ``sum-norm`` (group scores from sum-normalised distributions instead of
-max-relative ones); and the bilateral filter: ``no-filter``, ``sigma-<f>`` (spatial sigma
-f times the scene's median 16-NN distance).
+``gaussdet``: the run's configuration (the defaults: the best measured setting);
+``paper``: every choice of the paper (:meth:`RunConfig.paper`).
+
+The paper's ablations (section 6 and supplementary D) are taken from the paper's
+setting: ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K instead of the
+ensemble), ``bbox`` (the "GaussDet + bbox" baseline), ``kmeans`` (OpenGaussian-style
+k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filter's
+``no-filter`` and ``sigma-<f>`` (spatial sigma f times the median 16-NN distance); and
+each choice beyond the paper alone on top of it: ``occlusion-aware``, ``repair``,
+``prior-gate`` / ``prior-soft``, ``views-<M>``.
+
+Each beyond-the-paper choice removed from the defaults: ``no-occlusion``, ``no-repair``,
+``no-prior``, ``no-views``. ``a+b``: both, in turn.
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -23,26 +29,43 @@ from gaussdet.errors import GaussDetError
 from gaussdet.eval.lerf_ovs import evaluate_lerf_ovs
 from gaussdet.eval.ref_lerf import evaluate_ref_lerf
 from gaussdet.pipeline import Pipeline
+from gaussdet.vasd.repair import RepairConfig
 from gaussdet.vasd.stats import DEFAULT_KS
 
-DEFAULT_VARIANTS = ("gaussdet", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "sum-norm")
+DEFAULT_VARIANTS = ("gaussdet", "paper", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "repair",
+                    "sum-norm")
 FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
-# Every single K of the paper's ensemble (0 = all views): the synthetic benchmark's full table.
-BENCHMARK_VARIANTS = ("gaussdet", "no-sbr", *(f"topk-{k}" for k in DEFAULT_KS), "bbox", "kmeans", "occlusion-aware",
-                      "sum-norm")
+# The synthetic benchmark's full table: the defaults, the paper and every single K of its
+# ensemble (0 = all views), each choice beyond the paper alone and removed.
+BENCHMARK_VARIANTS = ("gaussdet", "paper", "occlusion-aware", "repair", "prior-gate", "views-12", "no-occlusion",
+                      "no-repair", "no-prior", "no-views")
+PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "occlusion-aware", "repair",
+                   "prior-", "views-")
 
 
 def variant_config(cfg: RunConfig, name: str, kmeans_k: int = 64) -> RunConfig:
-    """The configuration of variant ``name`` of the run ``cfg``."""
+    """The configuration of variant ``name`` of the run ``cfg`` (see the module docstring)."""
+    if "+" in name:  # the parts in turn, e.g. paper+repair
+        for part in name.split("+"):
+            cfg = _one(cfg, part, kmeans_k, compose=True)
+        return cfg
+    return _one(cfg, name, kmeans_k, compose=False)
+
+
+def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
+    if not compose and name.startswith(PAPER_ABLATIONS):
+        cfg = cfg.paper()  # a paper ablation departs from the paper's setting
     q, v, g = cfg.query, cfg.vasd, cfg.grouping
     if name == "gaussdet":
         return cfg
+    if name == "paper":
+        return cfg.paper()
     if name == "no-sbr":
         return replace(cfg, vasd=replace(v, sbr=False))
     if name.startswith("topk-"):
         return replace(cfg, query=replace(q, topk=int(name[5:])))
     if name == "bbox":
-        return replace(cfg, label_assignment="bbox")
+        return replace(cfg, label_assignment="bbox", vasd=replace(v, repair=None))
     if name == "sum-norm":
         return replace(cfg, query=replace(q, score_norm="sum"))
     if name == "no-filter":
@@ -53,6 +76,20 @@ def variant_config(cfg: RunConfig, name: str, kmeans_k: int = 64) -> RunConfig:
         return replace(cfg, vasd=replace(v, occlusion_aware=True))
     if name == "kmeans":
         return replace(cfg, grouping=replace(g, method="kmeans", k=kmeans_k))
+    if name == "repair":
+        return replace(cfg, vasd=replace(v, repair=RepairConfig()))
+    if name.startswith("prior-"):  # prior-gate, prior-soft
+        return replace(cfg, query=replace(q, referring_prior=name[6:]))
+    if name.startswith("views-"):  # views-12: view-dependent sentences from the 12 nearest views
+        return replace(cfg, query=replace(q, view_neighbors=int(name[6:])))
+    if name == "no-occlusion":
+        return replace(cfg, vasd=replace(v, occlusion_aware=False))
+    if name == "no-repair":
+        return replace(cfg, vasd=replace(v, repair=None))
+    if name == "no-prior":
+        return replace(cfg, query=replace(q, referring_prior="off"))
+    if name == "no-views":
+        return replace(cfg, query=replace(q, view_neighbors=0))
     raise GaussDetError(f"unknown ablation variant '{name}'")
 
 
@@ -70,7 +107,7 @@ def run_variants(pipe: Pipeline, views: list[str], out_root: str | Path, lerf_la
                      log=pipe.log, record=False)
         results = p.answer_queries(save_vasd=False)
         mdir = out_root / name / "masks"
-        pipe.render_masks(results, views, mdir, overlays=False)
+        p.render_masks(results, views, mdir, overlays=False)  # the variant's own (view-dependent) answers
         entry = {"seconds": round(time.perf_counter() - t, 2)}
         if lerf_labels is not None:
             entry["lerf_ovs_miou"] = evaluate_lerf_ovs(mdir, lerf_labels)["miou"]

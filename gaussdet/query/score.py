@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -33,10 +33,28 @@ class QueryConfig:
     sigma_range: float = 0.5
     select_threshold: float = 0.5
     topk: int | None = None  # a single K instead of the ensemble (ablation)
+    # A referring sentence's groups weighted by its head category's label score (beyond
+    # the paper): "off", "gate" (groups scoring >= prior_threshold for the category only)
+    # or "soft" (multiplied by that score).
+    referring_prior: str = "gate"
+    prior_threshold: float = 0.5
+    # A view-dependent sentence ("the leftmost mug") answered in each output view from the
+    # view_neighbors views nearest it (beyond the paper; 0 = off, one 3D answer for all).
+    view_neighbors: int = 12
 
     def __post_init__(self):
         if self.score_norm not in ("max", "sum"):
             raise ConfigError(f"score_norm must be 'max' or 'sum', got '{self.score_norm}'")
+        if self.referring_prior not in ("off", "gate", "soft"):
+            raise ConfigError(f"referring_prior must be off, gate or soft, got '{self.referring_prior}'")
+        if self.view_neighbors < 0:
+            raise ConfigError(f"view_neighbors must be >= 0, got {self.view_neighbors}")
+        if not 0 <= self.prior_threshold <= 1:
+            raise ConfigError(f"prior_threshold must be in [0, 1], got {self.prior_threshold}")
+
+    def paper(self) -> "QueryConfig":
+        """The paper's choices: referring expressions without a prior, one 3D answer each."""
+        return replace(self, referring_prior="off", view_neighbors=0)
 
 
 @dataclass
@@ -57,16 +75,20 @@ def group_score(dist: np.ndarray, col: int, norm: str) -> np.ndarray:
 
 
 def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.ndarray], col: int,
-                index: NeighborIndex | None, cfg: QueryConfig = QueryConfig()) -> QueryResult:
+                index: NeighborIndex | None, cfg: QueryConfig = QueryConfig(),
+                prior: dict[str, np.ndarray] | None = None) -> QueryResult:
     """Args:
         levels: level -> [N] group ids; dists: level -> [G, 1 + C] VASD; col: the query's
-        column (1 + prompt index); index: the neighbour graph (None skips the filter).
+        column (1 + prompt index); index: the neighbour graph (None skips the filter);
+        prior: level -> [G] weights in [0, 1] multiplying the group scores (None: none).
     """
     n = len(next(iter(levels.values())))
     s = np.zeros(n, np.float64)
     gs = {}
     for lv, ids in levels.items():
         g = group_score(dists[lv], col, cfg.score_norm)
+        if prior is not None:
+            g = g * prior[lv]
         gs[lv] = g
         s += np.where(ids >= 0, g[np.maximum(ids, 0)], 0.0)
     s /= len(levels)
@@ -79,6 +101,15 @@ def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.n
         sigma_s = cfg.sigma_spatial if cfg.sigma_spatial is not None else cfg.sigma_spatial_scale * index.median_nn
         s = bilateral_filter(s, index, sigma_s, cfg.sigma_range)
     return QueryResult(query, s.astype(np.float32), s >= cfg.select_threshold, gs)
+
+
+def category_prior(dist: np.ndarray, col: int, cfg: QueryConfig) -> np.ndarray:
+    """[G] weights of a referring sentence's groups from its head category's column of the
+    label space's VASD (``cfg.referring_prior``: gate or soft)."""
+    g = group_score(dist, col, cfg.score_norm)
+    if cfg.referring_prior == "gate":
+        return (g >= cfg.prior_threshold).astype(np.float64)
+    return g
 
 
 def bilateral_filter(s: np.ndarray, index: NeighborIndex, sigma_s: float, sigma_r: float) -> np.ndarray:

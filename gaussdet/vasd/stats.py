@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -14,32 +14,41 @@ from gaussdet.errors import READ_ERRORS, ConfigError, GaussDetError
 from gaussdet.render.rasterize import isolated_group_weights, rasterize
 from gaussdet.render.view import camera_tensors
 from gaussdet.utils.atomic import save_npz
+from gaussdet.vasd.repair import RepairConfig
 
 DEFAULT_KS = (20, 40, 60, 80, 120, 0)  # 0 = all views (|V|)
 
 
 @dataclass(frozen=True)
 class VASDConfig:
-    """Parameters of view filtering and VASD (paper defaults).
+    """Parameters of view filtering and VASD. Defaults: the best measured setting (see
+    README); :meth:`paper` gives the paper's choices.
 
     opacity_threshold / significance_threshold: a Gaussian votes in a view only above
     both (0.1, 0.2); ks: the top-K ensemble, 0 meaning |V| (K > |V| clamps);
     sbr: keep background votes (Semantic Background Regulariser);
     occlusion_aware: significance from the full-scene render instead of the
-    isolated-groups render, so Gaussians hidden behind other objects do not vote.
+    isolated-groups render, so Gaussians hidden behind other objects do not vote;
+    repair: split groups whose Gaussians' label votes disagree (``vasd/repair.py``,
+    None = off). Both are beyond the paper.
     """
 
     opacity_threshold: float = 0.1
     significance_threshold: float = 0.2
     ks: tuple[int, ...] = DEFAULT_KS
     sbr: bool = True
-    occlusion_aware: bool = False
+    occlusion_aware: bool = True
+    repair: RepairConfig | None = field(default_factory=RepairConfig)
 
     def __post_init__(self):
         if not self.ks or any(k < 0 for k in self.ks):
             raise ConfigError(f"ks must be non-empty, each >= 0 (0 = all views), got {self.ks}")
         if not (0 <= self.significance_threshold < 1 and 0 <= self.opacity_threshold < 1):
             raise ConfigError("opacity and significance thresholds must be in [0, 1)")
+
+    def paper(self) -> "VASDConfig":
+        """The paper's choices: isolated-groups significance, groups as clustered."""
+        return replace(self, occlusion_aware=False, repair=None)
 
 
 @dataclass

@@ -118,9 +118,10 @@ class GaussDetViewer:
         self.labels = gui.add_dropdown("Labels / earlier", ["(pick)"] + self.labels_)
         self.threshold = gui.add_slider("Threshold", 0.0, 1.0, 0.01, self.pipe.config.query.select_threshold)
         self.status = gui.add_markdown("Type a label or a referring expression and press Ask.")
-        levels = list(self.pipe.groups().levels)
+        stats = self.pipe.vasd_stats()  # the groups the answers use (repaired, if so)
+        levels = list(stats)
         self.level = gui.add_dropdown("Group level", levels, initial_value="m" if "m" in levels else levels[0])
-        self.group = gui.add_slider("Group", 0, max(0, self.pipe.groups().num_groups(self.level.value) - 1), 1, 0)
+        self.group = gui.add_slider("Group", 0, max(0, stats[self.level.value].num_groups - 1), 1, 0)
         self.show_group = gui.add_button("Show group VASD")
         self.vasd_image = gui.add_image(np.zeros((8, 8, 3), np.uint8), label="VASD")
         self.vasd_text = gui.add_markdown("")
@@ -130,7 +131,7 @@ class GaussDetViewer:
         self.labels.on_update(lambda ev: self._pick_label())
         self.threshold.on_update(lambda ev: self._rethreshold())
         self.show_group.on_click(lambda ev: self.show_vasd(self.level.value, int(self.group.value)))
-        self.level.on_update(lambda ev: setattr(self.group, "max", max(0, self.pipe.groups().num_groups(self.level.value) - 1)))
+        self.level.on_update(lambda ev: setattr(self.group, "max", max(0, self.pipe.vasd_stats()[self.level.value].num_groups - 1)))
         self.export.on_click(lambda ev: self.export_selection(ev.client))
         self.snap.on_click(lambda ev: self.save_view(ev.client))
 
@@ -199,12 +200,11 @@ class GaussDetViewer:
         fig.savefig(buf, format="png", dpi=90)
         plt.close(fig)
         self.vasd_image.image = np.asarray(Image.open(buf).convert("RGB"))
-        vs = self.pipe.store.load_view_stats(level) if self.pipe.store.views_path(level).is_file() else None
-        if vs is not None:
-            top = np.argsort(-vs.visibility[:, group], kind="stable")[:5]
-            self.vasd_text.content = "Top views: " + ", ".join(
-                f"{vs.view_names[i]} ({vs.visibility[i, group]:.2f})" for i in top)
-        sel = self.pipe.groups().levels[level] == group
+        vs = self.pipe.vasd_stats()[level]
+        top = np.argsort(-vs.visibility[:, group], kind="stable")[:5]
+        self.vasd_text.content = "Top views: " + ", ".join(
+            f"{vs.view_names[i]} ({vs.visibility[i, group]:.2f})" for i in top)
+        sel = vs.group_ids == group
         self.splats.rgbs = np.where(sel[self.index][:, None], 0.35 * self.base_rgb + 0.65 * HIGHLIGHT,
                                     0.35 * self.base_rgb).astype(np.float32)
 

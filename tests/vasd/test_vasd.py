@@ -87,8 +87,9 @@ def test_isolated_significance_ignores_occluders_occlusion_aware_does_not():
     m.means[gids == 1, 1] += 1.0  # behind along the view direction (camera looks along +y)
     cs = [Camera("c", look_at([-0.5, -3, 0], [-0.5, 0, 0]), intrinsics(60, 60, 32, 24), 64, 48)]
     st = scene_tensors(m)
-    iso = compute_view_stats(st, cs, gids, "0", VASDConfig(), progress=False)
+    iso = compute_view_stats(st, cs, gids, "0", VASDConfig().paper(), progress=False)
     occ = compute_view_stats(st, cs, gids, "0", VASDConfig(occlusion_aware=True), progress=False)
-    alone = compute_view_stats(scene_tensors(m.subset(gids == 1)), cs, np.zeros(80, int), "0", progress=False)
+    alone = compute_view_stats(scene_tensors(m.subset(gids == 1)), cs, np.zeros(80, int), "0", VASDConfig().paper(),
+                               progress=False)
     assert iso.visibility[0, 1] == pytest.approx(alone.visibility[0, 0])  # as if rendered alone
     assert iso.visibility[0, 1] > 0.1 and occ.visibility[0, 1] < iso.visibility[0, 1] / 2

@@ -1,0 +1,107 @@
+"""Group repair from the label votes (beyond the paper).
+
+A merged instance group (two touching objects, an object with a piece of the table) can
+only be all right or all wrong. Its Gaussians' own votes tell the parts apart: summed
+over the views in which a Gaussian is valid, the label map under its centre votes mostly
+for its own object (or for the background). A group whose voting Gaussians fall into
+several dominant labels, each held by enough of them, is split by label; Gaussians that
+never voted for any kept label join the part of their nearest voting neighbour. The
+parts' view statistics come from the same valid Gaussians, centres and significances
+(no new renders), so their VASD is computed from the same votes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gaussdet.errors import ConfigError
+from gaussdet.io.detections import Detections
+from gaussdet.labelmap import build_label_map
+
+
+@dataclass(frozen=True)
+class RepairConfig:
+    """min_fraction: a part holds at least this share of its group's voting Gaussians;
+    min_size: and at least this many Gaussians."""
+
+    min_fraction: float = 0.2
+    min_size: int = 20
+
+    def __post_init__(self):
+        if not 0 < self.min_fraction <= 0.5:
+            raise ConfigError(f"repair min_fraction must be in (0, 0.5], got {self.min_fraction}")
+        if self.min_size < 1:
+            raise ConfigError(f"repair min_size must be >= 1, got {self.min_size}")
+
+
+def gaussian_votes(stats, det: Detections) -> np.ndarray:
+    """[N, 1 + C] per Gaussian: significance-weighted label-map votes summed over the
+    views in which it is valid (column 0 = background)."""
+    C1 = len(det.prompts) + 1
+    n = len(stats.group_ids)
+    out = np.zeros(n * C1, np.float64)
+    for v, name in enumerate(stats.view_names):
+        w, h = stats.sizes[v]
+        lab = build_label_map(det.images[name], w, h)[stats.py[v], stats.px[v]] + 1
+        out += np.bincount(stats.gid[v].astype(np.int64) * C1 + lab, weights=stats.sig[v], minlength=n * C1)
+    return out.reshape(n, C1)
+
+
+def split_groups(group_ids: np.ndarray, votes: np.ndarray, means: np.ndarray,
+                 cfg: RepairConfig = RepairConfig()) -> np.ndarray:
+    """[N] new group ids (-1 kept): every group split into its well-supported dominant
+    labels. Args: group_ids [N]; votes [N, 1 + C] (:func:`gaussian_votes`); means [N, 3]."""
+    ids = np.asarray(group_ids)
+    out = np.full(len(ids), -1, np.int64)
+    G = int(ids.max()) + 1 if (ids >= 0).any() else 0
+    order = np.argsort(ids, kind="stable")
+    bounds = np.searchsorted(ids[order], np.arange(G + 1))
+    nxt = 0
+    for g in range(G):
+        members = order[bounds[g] : bounds[g + 1]]
+        if len(members) == 0:
+            continue
+        part = _parts(votes[members], means[members], cfg)
+        out[members] = nxt + part
+        nxt += int(part.max()) + 1
+    return out
+
+
+def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
+    """[M] part index (0..P-1) of one group's members."""
+    m = len(h)
+    voting = h.sum(1) > 0
+    nv = int(voting.sum())
+    if nv == 0:
+        return np.zeros(m, np.int64)
+    dom = h[voting].argmax(1)
+    counts = np.bincount(dom, minlength=h.shape[1])
+    kept = np.nonzero(counts >= max(cfg.min_size, cfg.min_fraction * nv))[0]
+    if len(kept) <= 1:
+        return np.zeros(m, np.int64)
+    kept = kept[np.argsort(-counts[kept], kind="stable")]  # the largest part keeps index 0
+    hk = h[:, kept]
+    decided = hk.sum(1) > 0
+    part = np.full(m, -1, np.int64)
+    part[decided] = hk[decided].argmax(1)
+    if (~decided).any():
+        _, nn = cKDTree(x[decided]).query(x[~decided])
+        part[~decided] = part[decided][nn]
+    return part
+
+
+def repaired_stats(stats, new_ids: np.ndarray):
+    """The :class:`~gaussdet.vasd.stats.ViewStats` of the parts: the same valid Gaussians per view, visibility
+    s_iv recounted per part. (Footprint boxes are not kept: the bbox baseline needs
+    whole groups.)"""
+    G = int(new_ids.max()) + 1
+    sizes = np.bincount(new_ids[new_ids >= 0], minlength=G).astype(np.float64)
+    vis = np.zeros((len(stats.view_names), G), np.float32)
+    for v in range(len(stats.view_names)):
+        vis[v] = np.bincount(new_ids[stats.gid[v]], minlength=G) / np.maximum(sizes, 1)
+    return replace(stats, group_ids=new_ids.astype(np.int32), visibility=vis,
+                   boxes=np.full((len(stats.view_names), G, 4), np.nan, np.float32),
+                   meta={**stats.meta, "repaired": True, "groups_before": stats.num_groups})

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from gaussdet.errors import ConfigError
+from gaussdet.io.detections import Detections, ImageDetections
+from gaussdet.vasd.repair import RepairConfig, gaussian_votes, repaired_stats, split_groups
+from gaussdet.vasd.stats import ViewStats
+from gaussdet.vasd.vasd import vasd_from_stats
+
+
+def _merged_scene():
+    """Group 0 merges two objects side by side (x < 0: an apple, x > 0: a book) and group 1
+    is one clean apple; two views, boxes around each object's projected centres."""
+    rng = np.random.default_rng(0)
+    n_a, n_b, n_c = 60, 40, 30
+    means = np.concatenate([rng.uniform([-2, 0, 0], [-1, 1, 1], (n_a, 3)), rng.uniform([1, 0, 0], [2, 1, 1], (n_b, 3)),
+                            rng.uniform([5, 0, 0], [6, 1, 1], (n_c, 3))])
+    ids = np.array([0] * (n_a + n_b) + [1] * n_c, np.int32)
+    W, H = 100, 20
+    px = np.clip(((means[:, 0] + 3) * 10).astype(np.int32), 0, W - 1)  # x -> column
+    py = np.full(len(means), 10, np.int32)
+    gid = [np.arange(len(means), dtype=np.int32)] * 2
+    stats = ViewStats("m", ["v0", "v1"], [(W, H)] * 2, ids, gid, [px] * 2, [py] * 2,
+                      [np.full(len(means), 0.8, np.float32)] * 2, np.ones((2, 2), np.float32),
+                      np.full((2, 2, 4), np.nan, np.float32))
+    boxes = np.array([[0, 0, 25, 20], [35, 0, 55, 20], [75, 0, 95, 20]], np.float32)  # apple, book, apple
+    img = ImageDetections(boxes, np.array([0, 1, 0]), np.ones(3, np.float32), W, H)
+    det = Detections(["apple", "book"], {"v0": img, "v1": img})
+    return stats, det, means, n_a, n_b
+
+
+def test_a_merged_group_splits_by_its_votes_and_keeps_clean_groups():
+    stats, det, means, n_a, n_b = _merged_scene()
+    votes = gaussian_votes(stats, det)
+    assert votes.shape == (len(means), 3) and np.allclose(votes.sum(1), 1.6)
+    new = split_groups(stats.group_ids, votes, means)
+    assert len(np.unique(new[: n_a])) == 1 and len(np.unique(new[n_a : n_a + n_b])) == 1
+    assert new[0] != new[n_a]  # the apple and the book are apart
+    assert len(np.unique(new)) == 3
+    rs = repaired_stats(stats, new)
+    v = vasd_from_stats(rs, det)
+    apple, book = new[0], new[n_a]
+    assert v.ensemble[apple].argmax() == 1 and v.ensemble[book].argmax() == 2
+    # before the repair the merged group is mixed: 60 % apple, 40 % book
+    v0 = vasd_from_stats(stats, det)
+    np.testing.assert_allclose(v0.ensemble[0, 1:], [0.6, 0.4], atol=1e-6)
+
+
+def test_small_minorities_and_silent_gaussians_do_not_split():
+    stats, det, means, n_a, n_b = _merged_scene()
+    votes = gaussian_votes(stats, det)
+    new = split_groups(stats.group_ids, votes, means, RepairConfig(min_fraction=0.45))
+    assert len(np.unique(new)) == 2  # the book holds 40 % < 45 %: no split
+    votes[n_a:n_a + n_b] = 0  # the book never voted: its Gaussians follow their nearest voter
+    assert len(np.unique(split_groups(stats.group_ids, votes, means))) == 2
+
+
+def test_repair_config_is_checked():
+    with pytest.raises(ConfigError):
+        RepairConfig(min_fraction=0.8)
+    with pytest.raises(ConfigError):
+        RepairConfig(min_size=0)
