@@ -30,7 +30,6 @@ from gaussdet.eval.lerf_ovs import evaluate_lerf_ovs
 from gaussdet.eval.ref_lerf import evaluate_ref_lerf
 from gaussdet.pipeline import Pipeline
 from gaussdet.vasd.repair import RepairConfig
-from gaussdet.vasd.stats import DEFAULT_KS
 
 DEFAULT_VARIANTS = ("gaussdet", "paper", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "repair",
                     "sum-norm")
