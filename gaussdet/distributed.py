@@ -101,6 +101,12 @@ def _pool(ray, cls, workers: int, device: str | None, cpus: float, *args):
     return [actor.remote(*args, max(1, int(cpus))) for _ in range(workers)]
 
 
+def _worker_failed(e: Exception, then: str = "") -> GaussDetError:
+    """Ray's errors (RayActorError, RayTaskError, ...) as one line: their text ends with the cause."""
+    last = [ln for ln in str(e).splitlines() if ln.strip()]
+    return GaussDetError(f"a Ray worker failed ({type(e).__name__}: {last[-1] if last else e}){then}")
+
+
 @contextlib.contextmanager
 def _resumable():
     """A worker lost for good mid-job: one line; what finished is kept for the rerun."""
@@ -108,19 +114,16 @@ def _resumable():
         yield
     except GaussDetError:
         raise
-    except Exception as e:  # Ray's errors end with the cause
-        last = [ln for ln in str(e).splitlines() if ln.strip()]
-        raise GaussDetError(f"a Ray worker failed ({type(e).__name__}: {last[-1] if last else e}); "
-                            f"finished images are kept, run again to resume") from None
+    except Exception as e:
+        raise _worker_failed(e, "; finished images are kept, run again to resume") from None
 
 
 def _get(ray, refs):
-    """ray.get, with a worker that died on the way as one line (the reason's last line)."""
+    """ray.get, with a worker that died on the way as one line."""
     try:
         return ray.get(refs)
-    except Exception as e:  # RayActorError, RayTaskError, ...: their text ends with the cause
-        last = [ln for ln in str(e).splitlines() if ln.strip()]
-        raise GaussDetError(f"a Ray worker failed ({type(e).__name__}: {last[-1] if last else e})") from None
+    except Exception as e:
+        raise _worker_failed(e) from None
 
 
 def detect_scene_ray(scene: Scene, detector: DetectorConfig, prompts: list[str], cache_dir: str | Path,
