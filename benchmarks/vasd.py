@@ -6,9 +6,11 @@
     python benchmarks/vasd.py --part collect --keep DIR   # score the kept masks of a quality run
     python benchmarks/vasd.py --part bbox-evidence --keep DIR   # why the bbox baseline fails there
     python benchmarks/vasd.py --part filter --keep DIR   # bilateral filter off / spatial sigma 0.5x-4x
+    python benchmarks/vasd.py --part repair --keep DIR   # group purity and best-match IoU before / after repair
 
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
-GaussDet and its ablations, LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
+the defaults, the paper's setting and each choice beyond the paper alone and removed,
+LeRF-OVS and Ref-LeRF mIoU per seed and their mean.
 timing: one isolated-groups render per view for all groups (ours) against rendering
 every group alone in every view (the loop the paper describes), same views, same run,
 written two ways: each group's Gaussians as a subset, and (as usually written) the full
@@ -138,6 +140,43 @@ def filter_variants(keep: str) -> dict:
             for n in names}
     return {"mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+
+
+def repair_purity(keep: str) -> dict:
+    """Group repair measured on the groups themselves, per seed of a kept quality run and
+    level: groups before and after, median purity of the object groups (share of a group's
+    Gaussians from its majority object) and the mean over objects of their best-match IoU
+    (the largest IoU, as Gaussian sets, of the object with any one group). Cached stages."""
+    out = {}
+    for root, seed in _kept_seeds(keep):
+        sd = root / "scene"
+        pipe, gt = _seed_pipeline(root, seed, record=False)
+        inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
+        objects = [o["instance"] for o in gt["objects"]]
+        before = pipe.view_stats()
+        after = pipe.vasd_stats()
+        per_level = {}
+        for lv in before:
+            row = {}
+            for tag, ids in (("before", before[lv].group_ids), ("after", after[lv].group_ids)):
+                G = int(ids.max()) + 1
+                pur = []
+                for g in range(G):
+                    u, c = np.unique(inst[ids == g], return_counts=True)
+                    if len(u) and u[c.argmax()] >= 0:
+                        pur.append(c.max() / c.sum())
+                best = []
+                for o in objects:
+                    m = inst == o
+                    gs, inter = np.unique(ids[m], return_counts=True)
+                    sizes = np.bincount(ids[ids >= 0], minlength=G)
+                    ok = gs >= 0
+                    best.append(float((inter[ok] / (m.sum() + sizes[gs[ok]] - inter[ok])).max()) if ok.any() else 0.0)
+                row[tag] = {"groups": G, "median_object_group_purity": round(float(np.median(pur)), 3),
+                            "mean_object_best_match_iou": round(float(np.mean(best)), 3)}
+            per_level[lv] = row
+        out[root.name] = per_level
+    return {"repair_purity": out}
 
 
 def bbox_evidence(keep: str) -> dict:
@@ -294,7 +333,8 @@ def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["quality", "collect", "bbox-evidence", "filter", "timing", "latency"], required=True)
+    ap.add_argument("--part", choices=["quality", "collect", "bbox-evidence", "filter", "repair", "timing", "latency"],
+                    required=True)
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
@@ -315,6 +355,10 @@ def main() -> None:
         if not args.keep:
             raise SystemExit("--part bbox-evidence needs --keep DIR (the quality run's folder)")
         res.update(bbox_evidence(args.keep))
+    elif args.part == "repair":
+        if not args.keep:
+            raise SystemExit("--part repair needs --keep DIR (the quality run's folder)")
+        res.update(repair_purity(args.keep))
     elif args.part == "timing":
         res.update(timing())
     else:
