@@ -157,7 +157,21 @@ class RunStore:
             raise GaussDetError(f"output folder is not writable ({e.strerror})", self.out) from None
         self.fingerprints = Fingerprints(self.out / ".gaussdet" / "fingerprints.json")
         self.computed: list[str] = []  # stages made (not reused) by this process, in order
+        self.sweep_temporary()
         self._names: dict[str, str] | None = None
+
+    def sweep_temporary(self) -> int:
+        """Remove what a killed writer left: the atomic writer's temporary files
+        (``.<name>.<random>.tmp<suffix>``) are never artifacts. One run per OUT at a time."""
+        n = 0
+        for p in self.out.rglob(".*.tmp*"):
+            if p.is_file() and ".tmp" in p.name:
+                try:
+                    p.unlink()
+                    n += 1
+                except OSError:
+                    pass
+        return n
 
     # -- stages ----------------------------------------------------------------------------
     def stage(self, name: str, path: Path, inputs: dict) -> Stage:

@@ -57,7 +57,7 @@ def scores(out: Path) -> dict:
 def assert_same_as_alone(root: Path, batch_root: Path):
     for i in range(len(SEEDS)):
         a, b = scores(root / "alone" / f"s{i}"), scores(batch_root / f"s{i}")
-        assert a.keys() == b.keys()
+        assert a.keys() == b.keys(), sorted(set(a) ^ set(b))[:5]
         assert [k for k in a if a[k] != b[k]] == []
 
 
@@ -188,21 +188,49 @@ def test_ray_batch_survives_a_killed_worker(scenes, tmp_path):
     assert summary["engine"] == "ray (local)" and all(s["status"] == "done" for s in summary["scenes"])
 
 
+def _kill_marked(token: str) -> None:
+    """Kill every process carrying ``token`` in its environment (the killed driver's Ray
+    processes, whatever their process group) and wait until none is left."""
+    for _ in range(100):
+        pids = []
+        for env in Path("/proc").glob("[0-9]*/environ"):
+            try:
+                if token.encode() in env.read_bytes():
+                    pids.append(int(env.parent.name))
+            except OSError:
+                continue
+        pids = [q for q in pids if q != os.getpid()]
+        if not pids:
+            return
+        for q in pids:
+            try:
+                os.kill(q, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        time.sleep(0.1)
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the killed driver's processes in /proc")
 def test_killed_driver_reruns_skipping_finished_scenes(scenes, tmp_path):
     pytest.importorskip("ray")
     root, manifest = scenes
     out = tmp_path / "R"
+    token = f"GAUSSDET_KILLED_DRIVER_TEST={os.getpid()}-{time.time_ns()}"
+    env = {**os.environ, token.split("=")[0]: token.split("=")[1]}
     p = subprocess.Popen([sys.executable, "-m", "gaussdet", "batch", str(manifest), "--out", str(out),
                           "--ray", "local"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         start_new_session=True)
+                         start_new_session=True, env=env)
     try:
         t0 = time.time()
         while p.poll() is None and time.time() - t0 < 300 and not list(out.glob("*/.gaussdet/batch.json")):
             time.sleep(0.05)
-        p.send_signal(signal.SIGKILL)  # the driver only; Ray's own processes see it go
+        p.send_signal(signal.SIGKILL)  # the driver
         p.wait()
     finally:
         _kill_group(p)
+        # Its Ray workers may outlive it and finish the scene in flight (a user's rerun would then
+        # skip that one too); here they are stopped, so that what finished is known.
+        _kill_marked(token)
     finished = sorted(d.parent.parent.name for d in out.glob("*/.gaussdet/batch.json"))
     assert finished and not (out / "summary.json").exists()
     r = batch(manifest, out, "--ray", "local", start_new_session=True)
@@ -242,19 +270,19 @@ def _free_port(lo=20000, hi=30000):
 
 
 def test_batch_joins_a_running_cluster(scenes, tmp_path):
-    """`ray start --head` then `--ray ray://HEAD:PORT`, as the README's cluster example."""
+    """`ray start --head`, then the batch joins it by the head's address (as a driver on a
+    cluster node does; the README's ray:// client form goes through Ray's client server)."""
     pytest.importorskip("ray")
     root, manifest = scenes
     ray_bin = Path(sys.executable).with_name("ray")
-    gcs, client = _free_port(), _free_port(30000, 40000)
+    gcs = _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    subprocess.run([str(ray_bin), "start", "--head", "--port", str(gcs), "--ray-client-server-port", str(client),
-                    "--num-cpus", "2", "--include-dashboard", "false"], check=True, capture_output=True, env=env,
-                   timeout=120)
+    subprocess.run([str(ray_bin), "start", "--head", "--port", str(gcs), "--num-cpus", "2", "--include-dashboard",
+                    "false"], check=True, capture_output=True, env=env, timeout=120)
     try:
-        r = batch(manifest, tmp_path / "R", "--ray", f"ray://127.0.0.1:{client}")
+        r = batch(manifest, tmp_path / "R", "--ray", f"127.0.0.1:{gcs}")
     finally:
         subprocess.run([str(ray_bin), "stop", "--force"], capture_output=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert_same_as_alone(root, tmp_path / "R")
-    assert json.loads((tmp_path / "R" / "summary.json").read_text())["engine"] == f"ray (ray://127.0.0.1:{client})"
+    assert json.loads((tmp_path / "R" / "summary.json").read_text())["engine"] == f"ray (127.0.0.1:{gcs})"

@@ -130,3 +130,15 @@ def test_fingerprint_cache_is_used_and_survives_damage(tmp_path):
     assert fp2.file(f) not in ("cached", a)
     (tmp_path / "fp.json").write_text("{broken")
     assert Fingerprints(tmp_path / "fp.json").file(f) == fp2.file(f)
+
+
+def test_a_killed_writers_temporary_files_are_swept(tmp_path):
+    from gaussdet.store import RunStore
+
+    (tmp_path / "masks" / "f1").mkdir(parents=True)
+    left = tmp_path / "masks" / "f1" / ".vase.png.k2j3.tmp.png"  # what atomic_path leaves on SIGKILL
+    left.write_bytes(b"half")
+    keep = tmp_path / "masks" / "f1" / "vase.png"
+    keep.write_bytes(b"png")
+    RunStore(tmp_path, log=lambda *a: None)
+    assert not left.exists() and keep.exists()
