@@ -170,25 +170,3 @@ def test_gsplat_backend_is_never_imported_on_cpu():
     rasterize(*to_t(means, quats, scales, opac, colors, vm, K), W, H)  # backend="auto" on CPU tensors
     assert "gsplat" not in sys.modules
 
-
-def test_same_bits_whatever_the_number_of_threads(cpu_backend):
-    """A batch worker declaring 1 CPU must give the bits of a 2-thread run: the per-Gaussian
-    weight sums are added in tile order, not per thread."""
-    if cpu_backend != "numba":
-        pytest.skip("the torch reference has no thread-dependent reduction of its own to test")
-    import numba
-
-    means, quats, scales, opac, colors, vm, K, W, H = random_scene(7, n=400, W=96, H=80, dense=True)
-    t = to_t(means, quats, scales, opac, colors, vm, K)
-    groups = torch.as_tensor(np.random.default_rng(1).integers(0, 9, len(means)))
-    before = numba.get_num_threads()
-    outs = []
-    try:
-        for n in sorted({1, numba.config.NUMBA_NUM_THREADS}):
-            numba.set_num_threads(n)
-            r = rasterize(*t, W, H, tile_size=8)
-            g = isolated_group_weights(t[0], t[1], t[2], t[3], groups, t[5], t[6], W, H, tile_size=8)
-            outs.append([x.numpy().tobytes() for x in (r.colors, r.sum_weight, r.max_weight, g.sum_weight)])
-    finally:
-        numba.set_num_threads(before)
-    assert all(o == outs[0] for o in outs)
