@@ -198,6 +198,11 @@ class RunConfig:
             raise GaussDetError(f"not a GaussDet run configuration ({type(e).__name__})", path) from None
         if isinstance(d, dict):
             d = {k: v for k, v in d.items() if k != REPORT_KEY}
+            if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
+                if isinstance(d.get("vasd"), dict):
+                    d["vasd"] = {"repair": None, **d["vasd"]}
+                if isinstance(d.get("query"), dict):
+                    d["query"] = {"referring_prior": "off", "view_neighbors": 0, **d["query"]}
         try:
             return cls.from_dict(d)
         except ConfigError as e:

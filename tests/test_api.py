@@ -140,3 +140,15 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     for c in (d, p, mixed, off):  # run.json keeps exactly what ran
         assert RunConfig.from_dict(c.to_dict()) == c
     assert RunConfig.from_dict(d.to_dict()).paper() == p.paper()
+
+
+def test_a_run_json_from_before_the_presets_keeps_what_it_ran(tmp_path):
+    import json
+
+    from gaussdet.config import RunConfig
+
+    d = RunConfig(labels=("a",)).paper().to_dict()
+    del d["preset"], d["vasd"]["repair"], d["query"]["referring_prior"], d["query"]["view_neighbors"]
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    c = RunConfig.load(tmp_path / "run.json")
+    assert c.vasd.repair is None and c.query.referring_prior == "off" and c.query.view_neighbors == 0
