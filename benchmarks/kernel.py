@@ -6,7 +6,7 @@ Two scenes:
 * ``lerf``: the same points densified to 1,006,065 Gaussians in the same extent (9 jittered
   copies at half scale), one garden camera scaled to 986x728 (a LeRF view).
 
-Per backend: seconds per view (best of ``--repeat``) of a plain RGB render, RGB + 16
+Per backend: seconds per view (best of ``--repeat``, after one warm-up call) of a plain RGB render, RGB + 16
 feature channels (garden) and the isolated-groups significance pass VASD uses
 (``min_weight`` 0.2) with ~200 spatial groups (k-means of the centres); peak process
 memory of one view of each, measured in a fresh process per backend. Both backends are
@@ -88,6 +88,23 @@ def views(st, cams, groups, backend, part, repeat):
     return {k: float(np.mean(v)) for k, v in out.items()}, images
 
 
+def float64_check(st, cam, groups) -> dict:
+    """Both backends on the float64 scene (view 0): the kernel is exact. The float32 runs
+    timed above differ more: torch computes the depths in float32, where Gaussians at
+    nearly the same depth tie (then by index), while the kernel orders float64 depths."""
+    vm, K = (x.double() for x in camera_tensors(cam))
+    t = [x.double() for x in (st.means, st.quats, st.scales, st.opacities)]
+    c = sh_to_color(st.sh.double(), t[0], torch.linalg.inv(vm)[:3, 3])
+    r = {be: rasterize(*t, c, vm, K, cam.width, cam.height, backend=be) for be in BACKENDS}
+    i = {be: isolated_group_weights(*t, groups, vm, K, cam.width, cam.height, min_weight=0.2, backend=be)
+         for be in BACKENDS}
+    above = (i["torch"].max_weight > 0.2) | (i["numba"].max_weight > 0.2)
+    return {"rgb": float((r["torch"].colors - r["numba"].colors).abs().max()),
+            "max_weight": float((r["torch"].max_weight - r["numba"].max_weight).abs().max()),
+            "isolated_weights_above_0.2": float((i["torch"].max_weight - i["numba"].max_weight).abs()[above].max()),
+            "same_gaussians_above_0.2": bool(((i["torch"].max_weight > 0.2) == (i["numba"].max_weight > 0.2)).all())}
+
+
 def best_of(fn, repeat):
     fn()  # warm: numba compiles (or loads its cache) on the first call
     best, out = 1e9, None
@@ -142,7 +159,7 @@ def main() -> None:
         st, cams, groups = scene(part)
         res, imgs = {}, {}
         for be in BACKENDS:
-            res[be], imgs[be] = views(st, cams, groups, be, part, args.repeat if part == "garden" else 1)
+            res[be], imgs[be] = views(st, cams, groups, be, part, args.repeat)
         mem = {}
         for be in BACKENDS:
             r = subprocess.run([sys.executable, __file__, "--memory-probe", part, be, "--threads", str(args.threads)],
@@ -150,6 +167,7 @@ def main() -> None:
             peak, base = (float(x) for x in r.stdout.split())
             mem[be] = {"peak_mb": round(peak, 1), "scene_loaded_mb": round(base, 1),
                        "one_view_mb": round(peak - base, 1)}
+        exact = float64_check(st, cams[0], groups)
         rgb_diff = max(float((a - b).abs().max()) for a, b in zip(imgs["torch"]["rgb"], imgs["numba"]["rgb"]))
         # isolated pass with min_weight 0.2: weights above it are exact in both, below it bounded
         iso_diff = max(float((a - b).abs()[(a > 0.2) | (b > 0.2)].max()) for a, b in
@@ -162,6 +180,7 @@ def main() -> None:
             "isolated_over_plain_rgb": {be: round(res[be]["iso"] / res[be]["rgb"], 2) for be in BACKENDS},
             "max_abs_diff_numba_vs_torch": {"rgb": rgb_diff, "isolated_weights_above_0.2": iso_diff,
                                             "same_gaussians_above_0.2": same_valid},
+            "max_abs_diff_numba_vs_torch_float64": exact,
             "peak_memory_one_view": mem,
         }
     report["targets"] = {"speedup_numba_over_torch": 5.0, "isolated_over_plain_rgb": 1.5,

@@ -102,10 +102,8 @@ def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -
     out = []
     for cam in tqdm(cameras, desc="grouping: view weights", unit="view", disable=not progress):
         vm, K = camera_tensors(cam)
-        W = pixel_weights(st.means, st.quats, st.scales, st.opacities, vm, K, cam.width, cam.height)
-        if min_weight > 0:
-            keep = W.values() >= min_weight
-            W = torch.sparse_coo_tensor(W.indices()[:, keep], W.values()[keep], W.shape, check_invariants=False)
+        W = pixel_weights(st.means, st.quats, st.scales, st.opacities, vm, K, cam.width, cam.height,
+                          min_weight=min_weight)
         out.append(ViewWeights(W))
     return out
 

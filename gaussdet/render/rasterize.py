@@ -111,9 +111,10 @@ def rasterize(
                 far_plane, eps2d)
             return RenderOutput(c, a, None, m2, r, d, wmax, wsum)
     with torch.no_grad():
-        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         if _use_numba(backend, means):
-            return _rasterize_numba(proj, colors, width, height, tile_size or 16, alpha_max, background, render_depth)
+            return _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width, height, eps2d,
+                                    near_plane, far_plane, tile_size or 16, alpha_max, background, render_depth)
+        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size)
         feats = colors
@@ -178,12 +179,12 @@ def isolated_group_weights(
     if group_ids.shape != opacities.shape:
         raise ValueError(f"group_ids has shape {tuple(group_ids.shape)}, expected {tuple(opacities.shape)}")
     with torch.no_grad():
-        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         g = group_ids.long()
         g = torch.where(g < 0, g.max().clamp_min(0) + 1, g) if len(g) else g
         if _use_numba(backend, means):
-            wmax, wsum = _isolated_numba(proj, g, width, height, tile_size or 16, alpha_max, min_weight)
-            return GroupWeights(wmax, wsum, proj.means2d, proj.radii, proj.depths)
+            return _isolated_numba(means, quats, scales, opacities, g, viewmat, K, width, height, eps2d, near_plane,
+                                   far_plane, tile_size or 16, alpha_max, min_weight)
+        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size, group_ids=g)
         comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=False, t_stop=min_weight)
@@ -205,6 +206,8 @@ def pixel_weights(
     eps2d: float = 0.3,
     alpha_max: float = 0.99,
     tile_size: int | None = None,
+    min_weight: float = 0.0,
+    backend: str = "auto",
 ) -> Tensor:
     """The blending weights of one view as a sparse matrix.
 
@@ -213,12 +216,20 @@ def pixel_weights(
     (mask) resolution lets per-Gaussian features be trained with plain sparse matmuls.
     To render at a lower resolution pass a scaled camera (``Camera.scaled``).
 
+    Args:
+        min_weight: keep only the weights >= it (0 keeps every nonzero weight).
+        backend: "numba" (CPU), "torch" (CPU or CUDA) or "auto".
+        (others as :func:`rasterize`)
     Returns:
         Coalesced sparse COO tensor [H * W, N] (row-major pixel index ``y * W + x``).
     """
     _check(means, quats, scales, opacities, None)
+    _check_backend(backend, means, allow_gsplat=False)
     n = means.shape[0]
     with torch.no_grad():
+        if _use_numba(backend, means):
+            return _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, height, eps2d,
+                                        near_plane, far_plane, tile_size or 16, alpha_max, min_weight)
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
         tile_size = tile_size or 8
         rows = build_rows(proj, width, height, tile_size)
@@ -229,6 +240,9 @@ def pixel_weights(
         else:
             idx = torch.zeros(2, 0, dtype=torch.long, device=means.device)
             val = means.new_zeros(0)
+        if min_weight > 0:
+            keep = val >= min_weight
+            idx, val = idx[:, keep], val[keep]
         return torch.sparse_coo_tensor(idx, val, (width * height, n), check_invariants=False).coalesce()
 
 
@@ -272,61 +286,90 @@ def _use_numba(backend: str, means: Tensor) -> bool:
     return backend == "numba"
 
 
-def _tiles(proj: Projection, width: int, height: int, ts: int):
-    """Per-Gaussian tile ranges and the depth order of the Gaussians that touch a tile."""
+def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, K, width, height, eps2d, near, far,
+                   ts):
+    """Project with the compiled kernel, order the visible Gaussians by depth, build their
+    records and bin them into ts-pixel tiles."""
+    if not 1 <= ts <= _numba.MAX_TILE:
+        raise ValueError(f"the numba backend's tiles are 1 to {_numba.MAX_TILE} pixels wide, got tile_size={ts}")
+    dt = means.dtype
+    arr = lambda t: np.ascontiguousarray(t.detach().to(dt).numpy())  # noqa: E731
+    f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
+    prj, depths, radii, tiles, ok = _numba.project(arr(means), arr(quats), arr(scales), arr(opacities), f64(viewmat),
+                                                   f64(K), int(width), int(height), float(eps2d), float(near),
+                                                   float(far), ts)
     tw, th = (width + ts - 1) // ts, (height + ts - 1) // ts
-    m, e = proj.means2d.double(), proj.extent.double()
-    x0 = torch.floor((m[:, 0] - e[:, 0]) / ts).clamp(0, tw).long()
-    x1 = torch.ceil((m[:, 0] + e[:, 0]) / ts).clamp(0, tw).long()
-    y0 = torch.floor((m[:, 1] - e[:, 1]) / ts).clamp(0, th).long()
-    y1 = torch.ceil((m[:, 1] + e[:, 1]) / ts).clamp(0, th).long()
-    finite = torch.isfinite(proj.conics).all(1) & torch.isfinite(proj.opacities) & torch.isfinite(m).all(1)
-    ok = proj.visible & finite & (x1 > x0) & (y1 > y0)  # the fast-math kernels see finite values only
-    order = torch.argsort(proj.depths, stable=True)  # equal depths keep index order, as gsplat's radix sort
-    order = order[ok[order]]
-    start, ids = _numba.bin_tiles(order.numpy(), x0.numpy(), x1.numpy(), y0.numpy(), y1.numpy(), tw, tw * th)
-    return start, ids, tw, th
+    order = _numba.depth_order(depths, ok)
+    rec, rtiles = _numba.records(prj, tiles, order, feats, depths, with_depth)
+    start, ids = _numba.bin_tiles(rtiles, tw, tw * th, numba.get_num_threads())
+    proj = (torch.from_numpy(np.ascontiguousarray(prj[:, :2])).to(dt), torch.from_numpy(radii),
+            torch.from_numpy(depths).to(dt))
+    return rec, order, start, ids, tw, th, proj
 
 
-def _params(proj: Projection):
-    """(mean x, mean y, conic a, b, c, opacity, box half-width, half-height), float64 [N] each."""
-    f = lambda t: np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)  # noqa: E731
-    return (f(proj.means2d[:, 0]), f(proj.means2d[:, 1]), f(proj.conics[:, 0]), f(proj.conics[:, 1]),
-            f(proj.conics[:, 2]), f(proj.opacities), f(proj.extent[:, 0]), f(proj.extent[:, 1]))
+def _per_gaussian(order, wmax, ids, pairs, n, dt):
+    """Per-record max (over threads) and pair sums, scattered back to all N Gaussians."""
+    npdt = torch.empty(0, dtype=dt).numpy().dtype
+    out_max, out_sum = np.zeros(n, npdt), np.zeros(n, npdt)
+    _numba.per_gaussian(order, wmax, ids, pairs, out_max, out_sum)
+    return torch.from_numpy(out_max), torch.from_numpy(out_sum)
 
 
-def _rasterize_numba(proj: Projection, colors, width, height, ts, alpha_max, background, render_depth) -> RenderOutput:
-    dt = proj.means2d.dtype
-    n = proj.means2d.shape[0]
-    start, ids, tw, th = _tiles(proj, width, height, ts)
-    parts = [] if colors is None else [colors.detach().to(torch.float64)]
-    if render_depth:
-        parts.append(proj.depths.to(torch.float64)[:, None])
-    feats = torch.cat(parts, 1).numpy() if parts else np.zeros((n, 0))
-    img, T, wmax, pairs = _numba.composite(start, ids, _numba.tile_order(tw * th), *_params(proj),
-                                          np.ascontiguousarray(feats), width, height, tw, ts, float(alpha_max),
-                                          numba.get_num_threads())
+def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width, height, eps2d, near, far, ts,
+                     alpha_max, background, render_depth) -> RenderOutput:
+    dt = means.dtype
+    npdt = torch.empty(0, dtype=dt).numpy().dtype
+    n = means.shape[0]
+    feats = np.zeros((n, 0)) if colors is None else np.ascontiguousarray(colors.detach().numpy())
+    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(
+        means, quats, scales, opacities, feats, render_depth, viewmat, K, width, height, eps2d, near, far, ts)
+    D = rec.shape[1] - _numba.REC
+    bg = np.zeros(D)
+    if colors is not None and background is not None:
+        bg[:colors.shape[1]] = background.detach().double().cpu().numpy()
+    img = np.empty((height, width, D), npdt)
+    img[...] = bg.astype(npdt)
+    alphas = np.zeros((height, width), npdt)
+    wmax, pairs = _numba.composite(start, ids, _numba.tile_order(tw * th), rec, D, width, height, tw, ts,
+                                   float(alpha_max), numba.get_num_threads(), bg, img, alphas)
     img_t = torch.from_numpy(img)
-    T_t = torch.from_numpy(T)
     out_c = out_d = None
     if render_depth:
-        out_d = img_t[..., -1].to(dt)
+        out_d = img_t[..., -1]
         img_t = img_t[..., :-1]
     if colors is not None:
         out_c = img_t
-        if background is not None:
-            out_c = out_c + T_t[..., None] * background.to(torch.float64)
-        out_c = out_c.to(dt)
-    return RenderOutput(out_c, (1.0 - T_t).to(dt), out_d, proj.means2d, proj.radii, proj.depths,
-                        torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(_numba.sum_pairs(ids, pairs, n)).to(dt))
+    wmax_t, wsum_t = _per_gaussian(order, wmax, ids, pairs, n, dt)
+    return RenderOutput(out_c, torch.from_numpy(alphas), out_d, m2, radii, depths, wmax_t, wsum_t)
 
 
-def _isolated_numba(proj: Projection, g: Tensor, width, height, ts, alpha_max, t_stop):
-    dt = proj.means2d.dtype
-    start, ids, tw, th = _tiles(proj, width, height, ts)
+def _isolated_numba(means, quats, scales, opacities, g: Tensor, viewmat, K, width, height, eps2d, near, far, ts,
+                    alpha_max, t_stop) -> GroupWeights:
+    dt = means.dtype
+    n = means.shape[0]
+    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(
+        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts)
     ng = int(g.max()) + 1 if len(g) else 1
-    wmax, pairs = _numba.isolated(start, ids, _numba.tile_order(tw * th), *_params(proj),
-                                 np.ascontiguousarray(g.numpy(), dtype=np.int32), ng, width, height, tw, ts,
+    groups = np.ascontiguousarray(g.numpy()[order], dtype=np.int32)  # by record
+    wmax, pairs = _numba.isolated(start, ids, _numba.tile_order(tw * th), rec, groups, ng, width, height, tw, ts,
                                  float(alpha_max), float(t_stop), numba.get_num_threads())
-    wsum = _numba.sum_pairs(ids, pairs, len(g))
-    return torch.from_numpy(wmax.max(0)).to(dt), torch.from_numpy(wsum).to(dt)
+    wmax_t, wsum_t = _per_gaussian(order, wmax, ids, pairs, n, dt)
+    return GroupWeights(wmax_t, wsum_t, m2, radii, depths)
+
+
+def _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, alpha_max,
+                         min_weight) -> Tensor:
+    n = means.shape[0]
+    rec, order, start, ids, tw, th, _ = _numba_prepare(
+        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts)
+    perm = _numba.tile_order(tw * th)
+    args = (start, ids, perm, rec, width, height, tw, ts, float(alpha_max), float(min_weight))
+    none = np.zeros(0, np.int64)
+    counts = _numba.pixel_pairs(*args, none, none, np.zeros(0, np.int32), np.zeros(0))
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    total = int(counts.sum())
+    pix, recs, w = np.empty(total, np.int64), np.empty(total, np.int32), np.empty(total)
+    _numba.pixel_pairs(*args, offsets, pix, recs, w)
+    idx = torch.stack([torch.from_numpy(pix), torch.from_numpy(order[recs])])
+    val = torch.from_numpy(w).to(means.dtype)
+    return torch.sparse_coo_tensor(idx, val, (width * height, n), check_invariants=False).coalesce()

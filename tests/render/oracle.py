@@ -43,12 +43,12 @@ def project_one(mean, quat, scale, viewmat, K, W, H, eps2d=0.3, near=0.01):
     return mu, conic, tz
 
 
-def render(means, quats, scales, opac, colors, viewmat, K, W, H, alpha_max=0.99, groups=None):
+def render(means, quats, scales, opac, colors, viewmat, K, W, H, alpha_max=0.99, groups=None, eps2d=0.3):
     """Returns image [H, W, D], alpha [H, W], max_w [N], sum_w [N].
     With ``groups``, transmittance is tracked per group (each group alone)."""
     n = len(means)
     D = colors.shape[1]
-    projs = [project_one(means[i], quats[i], scales[i], viewmat, K, W, H) for i in range(n)]
+    projs = [project_one(means[i], quats[i], scales[i], viewmat, K, W, H, eps2d=eps2d) for i in range(n)]
     order = sorted([i for i in range(n) if projs[i] is not None], key=lambda i: (projs[i][2], i))
     img = np.zeros((H, W, D))
     alpha_img = np.zeros((H, W))
