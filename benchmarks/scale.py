@@ -128,7 +128,10 @@ def main() -> None:
         maps[c.name] = np.stack([lm[1]] + lm).astype(np.int32)
     ms = MaskSet(maps, small[0].width, small[0].height, "rendered level groups")
     fcfg = FeatureConfig(iterations=args.train_iterations)
-    weights = stage("grouping: view weights", f"{S} views", V / S, lambda: view_weights(st, small, progress=False), rep)
+    for be in ("torch", "numba"):  # the sparse pixel weights, both backends; numba's are used below
+        os.environ["GAUSSDET_CPU_BACKEND"] = be
+        weights = stage(f"grouping: view weights ({be})", f"{S} views", V / S,
+                        lambda: view_weights(st, small, progress=False), rep)
     targets, lv_names = prepare_targets(ms, small, fcfg)
     feats = stage("grouping: instance features", f"{args.train_iterations} iterations", ITERATIONS / args.train_iterations,
                   lambda: train_instance_features(st, weights, targets, lv_names, fcfg, progress=False)[0], rep)

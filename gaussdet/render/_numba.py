@@ -608,7 +608,6 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
         left = (y_hi - y_lo) * (x_hi - x_lo)
         al = np.zeros(ts)
         wrow = np.zeros(ts)
-        bestv = np.zeros(ts)
         L = np.zeros(ts)
         Cb = np.zeros(ts)
         pos = offsets[t] if write else 0
