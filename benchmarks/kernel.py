@@ -6,14 +6,16 @@ Two scenes:
 * ``lerf``: the same points densified to 1,006,065 Gaussians in the same extent (9 jittered
   copies at half scale), one garden camera scaled to 986x728 (a LeRF view).
 
-Per backend: seconds per view (best of ``--repeat``, after one warm-up call) of a plain RGB render, RGB + 16
+Per backend: seconds per view (best of ``--repeat``, after one warm-up call; the two
+backends run back to back in each repeat and the speed-up is the median of those paired
+ratios, so a slow spell of a shared machine counts against both) of a plain RGB render, RGB + 16
 feature channels (garden) and the isolated-groups significance pass VASD uses
 (``min_weight`` 0.2) with ~200 spatial groups (k-means of the centres); peak process
 memory of one view of each, measured in a fresh process per backend. Both backends are
 checked against each other (max abs difference), so a speed-up is never bought with a
 different image. Prints one JSON object.
 
-    python benchmarks/kernel.py [--repeat 3] [--threads 2] [--parts garden,lerf]
+    python benchmarks/kernel.py [--repeat 5] [--threads 2] [--parts garden,lerf]
 """
 
 from __future__ import annotations
@@ -63,29 +65,44 @@ def scene(part: str):
     return st, cams, groups
 
 
-def views(st, cams, groups, backend, part, repeat):
-    out = {"rgb": [], "iso": []}
-    if part == "garden":
-        out["rgb_feat16"] = []
+def views(st, cams, groups, part, repeat, backends=BACKENDS):
+    """Both backends timed back to back, ``repeat`` times per view and measure (after one
+    warm-up call each), so a slow spell of this shared machine hits both alike.
+    Returns (best seconds per backend and measure, averaged over the views), (each
+    repeat's torch / numba ratio, per measure), and the images of the last repeat."""
     feats16 = torch.randn(len(st), 16, generator=torch.Generator().manual_seed(0))
-    images = {"rgb": [], "iso": []}
+    measures = ["rgb", "iso"] + (["rgb_feat16"] if part == "garden" else [])
+    best = {be: {m: [] for m in measures} for be in backends}
+    ratios = {m: [] for m in measures}
+    images = {be: {"rgb": [], "iso": []} for be in backends}
     for cam in cams:
         vm, K = camera_tensors(cam)
         W, H = cam.width, cam.height
         c = sh_to_color(st.sh, st.means, torch.linalg.inv(vm)[:3, 3])
-        t, r = best_of(lambda: rasterize(st.means, st.quats, st.scales, st.opacities, c, vm, K, W, H,
-                                         backend=backend), repeat)
-        out["rgb"].append(t)
-        images["rgb"].append(r.colors)
-        if part == "garden":
-            cf = torch.cat([c, feats16], 1)
-            out["rgb_feat16"].append(best_of(lambda: rasterize(st.means, st.quats, st.scales, st.opacities, cf, vm, K,
-                                                               W, H, backend=backend), repeat)[0])
-        t, iso = best_of(lambda: isolated_group_weights(st.means, st.quats, st.scales, st.opacities, groups, vm, K, W,
-                                                        H, min_weight=0.2, backend=backend), repeat)
-        out["iso"].append(t)
-        images["iso"].append(iso.max_weight)
-    return {k: float(np.mean(v)) for k, v in out.items()}, images
+        cf = torch.cat([c, feats16], 1)
+        calls = {
+            "rgb": lambda be: rasterize(st.means, st.quats, st.scales, st.opacities, c, vm, K, W, H, backend=be),
+            "rgb_feat16": lambda be: rasterize(st.means, st.quats, st.scales, st.opacities, cf, vm, K, W, H,
+                                               backend=be),
+            "iso": lambda be: isolated_group_weights(st.means, st.quats, st.scales, st.opacities, groups, vm, K, W, H,
+                                                     min_weight=0.2, backend=be),
+        }
+        for m in measures:
+            out = {be: calls[m](be) for be in backends}  # warm: numba compiles (or loads its cache)
+            times = {be: [] for be in backends}
+            for _ in range(repeat):
+                for be in backends:
+                    t = time.perf_counter()
+                    out[be] = calls[m](be)
+                    times[be].append(time.perf_counter() - t)
+                if len(backends) == 2:
+                    ratios[m].append(times["torch"][-1] / times["numba"][-1])
+            for be in backends:
+                best[be][m].append(min(times[be]))
+                if m in images[be]:
+                    images[be][m].append(out[be].colors if m == "rgb" else out[be].max_weight)
+    return ({be: {m: float(np.mean(v)) for m, v in d.items()} for be, d in best.items()}, ratios,
+            images)
 
 
 def float64_check(st, cam, groups) -> dict:
@@ -135,7 +152,7 @@ def memory_probe(part: str, backend: str) -> None:
 
     th = threading.Thread(target=sample, daemon=True)
     th.start()
-    views(st, cams[:1], groups, backend, "lerf", 1)
+    views(st, cams[:1], groups, "lerf", 1, backends=(backend,))
     stop.set()
     th.join()
     print(f"{peak[0]} {base}")
@@ -143,7 +160,7 @@ def memory_probe(part: str, backend: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--parts", default="garden,lerf")
     ap.add_argument("--memory-probe", nargs=2, metavar=("PART", "BACKEND"), help=argparse.SUPPRESS)
@@ -157,9 +174,7 @@ def main() -> None:
                                                  "numba_threads": numba.get_num_threads()}}
     for part in args.parts.split(","):
         st, cams, groups = scene(part)
-        res, imgs = {}, {}
-        for be in BACKENDS:
-            res[be], imgs[be] = views(st, cams, groups, be, part, args.repeat)
+        res, ratios, imgs = views(st, cams, groups, part, args.repeat)
         mem = {}
         for be in BACKENDS:
             r = subprocess.run([sys.executable, __file__, "--memory-probe", part, be, "--threads", str(args.threads)],
@@ -176,7 +191,9 @@ def main() -> None:
         report[part] = {
             "gaussians": len(st), "views": len(cams), "size": [cams[0].width, cams[0].height], "groups": N_GROUPS,
             "seconds_per_view": {be: {k: round(v, 4) for k, v in res[be].items()} for be in BACKENDS},
-            "speedup_numba_over_torch": {k: round(res["torch"][k] / res["numba"][k], 2) for k in res["numba"]},
+            "speedup_numba_over_torch": {k: round(float(np.median(v)), 2) for k, v in ratios.items()},
+            "speedup_paired_runs": {k: [round(x, 2) for x in v] for k, v in ratios.items()},
+            "speedup_best_over_best": {k: round(res["torch"][k] / res["numba"][k], 2) for k in res["numba"]},
             "isolated_over_plain_rgb": {be: round(res[be]["iso"] / res[be]["rgb"], 2) for be in BACKENDS},
             "max_abs_diff_numba_vs_torch": {"rgb": rgb_diff, "isolated_weights_above_0.2": iso_diff,
                                             "same_gaussians_above_0.2": same_valid},

@@ -67,19 +67,18 @@ REC = 13
 
 
 @nb.njit(parallel=True, cache=True)
-def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts):
+def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, prj, tiles):
     """means [N, 3], quats [N, 4] wxyz, scales [N, 3], opacities [N]: any float dtype;
-    viewmat [4, 4], K [3, 3] float64.
+    viewmat [4, 4], K [3, 3] float64; prj [N, REC] float64 and tiles [N, 4] int32 are
+    scratch outputs (any contents; written where the docstring says).
     Returns prj [N, REC] float64 (the record columns: mean x, y, conic a, b, c, opacity,
     box half-sizes, ...; the means for every Gaussian, the rest where ok), depths [N],
     radii [N, 2] int32,
     tiles [N, 4] int32 (x0, x1, y0, y1; end exclusive, ts-pixel tiles), ok [N] bool
     (visible, finite, opacity >= 1/255, touches a tile)."""
     n = means.shape[0]
-    prj = np.empty((n, REC), np.float64)
     depths = np.zeros(n, np.float64)
     radii = np.zeros((n, 2), np.int32)
-    tiles = np.zeros((n, 4), np.int32)
     ok = np.zeros(n, np.bool_)
     tw = (width + ts - 1) // ts
     th = (height + ts - 1) // ts
@@ -163,25 +162,26 @@ def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, n
 
 
 @nb.njit(parallel=True, cache=True)
-def records(prj, tiles, order, feats, depths, with_depth):
+def records(prj, tiles, order, feats, depths, with_depth, rec, rtiles):
     """One record per visible Gaussian, in depth order (a tile then reads them nearly in
     sequence): rec [V, REC + D (+ 1)] and their tile ranges [V, 4], record k for Gaussian
-    order[k]; ``with_depth`` appends the camera depth as one more feature."""
+    order[k]; ``with_depth`` appends the camera depth as one more feature. rec and rtiles
+    are the (scratch) outputs, of those shapes. Returns the number of (tile, record) pairs."""
     v = order.shape[0]
     D = feats.shape[1]
-    rec = np.empty((v, REC + D + (1 if with_depth else 0)), np.float64)
-    rtiles = np.empty((v, 4), np.int32)
+    pairs = 0
     for k in nb.prange(v):
         i = order[k]
         for j in range(REC):
             rec[k, j] = prj[i, j]
         for j in range(4):
             rtiles[k, j] = tiles[i, j]
+        pairs += (tiles[i, 1] - tiles[i, 0]) * (tiles[i, 3] - tiles[i, 2])
         for d in range(D):
             rec[k, REC + d] = np.float64(feats[i, d])
         if with_depth:
             rec[k, REC + D] = depths[i]
-    return rec, rtiles
+    return pairs
 
 
 def depth_order(depths: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -223,11 +223,12 @@ def _fix_runs(order, hi, depths):
 
 
 @nb.njit(parallel=True, cache=True)
-def bin_tiles(rtiles, tw, n_tiles, nchunks):
+def bin_tiles(rtiles, tw, n_tiles, nchunks, ids):
     """rtiles: [V, 4] tile ranges (end exclusive) of the records, in depth order.
-    Returns (start [n_tiles + 1] int64, ids [M] int32): tile t holds the records
+    Returns start [n_tiles + 1] int64 and fills ids [M] int32: tile t holds the records
     ids[start[t]:start[t+1]], in depth order. ``nchunks`` slices of the records are
-    counted and filled in parallel."""
+    counted and filled in parallel. ids: the output, sized to the number of pairs
+    (:func:`records` counts them)."""
     v = rtiles.shape[0]
     step = (v + nchunks - 1) // nchunks
     counts = np.zeros((nchunks, n_tiles + 1), np.int64)
@@ -245,7 +246,8 @@ def bin_tiles(rtiles, tw, n_tiles, nchunks):
             fill[ch, t] = pos
             pos += counts[ch, t]
     start[n_tiles] = pos
-    ids = np.empty(pos, np.int32)
+    if pos != ids.shape[0]:
+        raise ValueError("bin_tiles: ids does not have one slot per (tile, record) pair")
     for ch in nb.prange(nchunks):
         for k in range(ch * step, min(v, (ch + 1) * step)):
             for ty in range(rtiles[k, 2], rtiles[k, 3]):
@@ -253,7 +255,7 @@ def bin_tiles(rtiles, tw, n_tiles, nchunks):
                     t = ty * tw + tx
                     ids[fill[ch, t]] = k
                     fill[ch, t] += 1
-    return start, ids
+    return start
 
 
 @nb.njit(cache=True, inline="always")
@@ -387,19 +389,20 @@ def _best(bestv, ts):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthreads, background, colors, alphas):
+def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthreads, background, colors, alphas,
+              wmax, pair_sum):
     """Plain compositing of the features rec[:, REC:REC + D] (D may be 0) into the given
     outputs (any float dtype; the caller fills them with ``background`` [D] and 0 first):
-    colors [H, W, D] (+ T_final * background), alphas [H, W] (1 - T_final).
-    Returns wmax [nthreads, V], pair_sum [len(ids)] (each (tile, Gaussian) pair's
-    accumulated weight; :func:`sum_pairs` adds them per Gaussian).
+    colors [H, W, D] (+ T_final * background), alphas [H, W] (1 - T_final); and
+    wmax [nthreads, V], pair_sum [len(ids)] (scratch, zeroed here): each thread's max
+    weights and each (tile, Gaussian) pair's accumulated weight (:func:`sum_pairs` adds
+    them per Gaussian).
 
     Within a tile each Gaussian, front to back, visits the rows of its box; each pixel
     still sums its Gaussians front to back (the per-pixel rule's order), stops for good at
     the T rule, and the tile ends when all its pixels have."""
-    v = rec.shape[0]
-    wmax = np.zeros((nthreads, v), np.float64)
-    pair_sum = np.zeros(ids.shape[0], np.float64)
+    wmax[:] = 0.0
+    pair_sum[:] = 0.0
     uts = np.uint64(ts)
     uD = np.uint64(D)
     for i in nb.prange(perm.shape[0]):
@@ -493,16 +496,16 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
                 for d in range(D):
                     c = acc[d, y - y_lo, x - x_lo] if D < WIDE else acc_wide[y - y_lo, x - x_lo, d]
                     colors[y, x, d] = c + Tf * background[d]
-    return wmax, pair_sum
+
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alpha_max, t_stop, nthreads):
-    """Isolated-groups weights. group: [V] int32 in [0, n_groups), by record.
-    Returns wmax [nthreads, V], pair_sum [len(ids)] (see :func:`composite`)."""
-    v = rec.shape[0]
-    wmax = np.zeros((nthreads, v), np.float64)
-    pair_sum = np.zeros(ids.shape[0], np.float64)
+def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alpha_max, t_stop, nthreads, wmax,
+             pair_sum):
+    """Isolated-groups weights. group: [V] int32 in [0, n_groups), by record; wmax and
+    pair_sum as :func:`composite`'s."""
+    wmax[:] = 0.0
+    pair_sum[:] = 0.0
     slot = np.full((nthreads, n_groups), -1, np.int32)  # group -> local slot, per thread
     stop = max(t_stop, 0.0)
     uts = np.uint64(ts)
@@ -581,7 +584,6 @@ def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alph
                 pair_sum[s + k] = tot
         for j in range(nloc):
             slot[tid, members[j]] = -1
-    return wmax, pair_sum
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)

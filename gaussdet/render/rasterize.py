@@ -13,6 +13,7 @@ else torch on CUDA, and numba on the CPU.
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 
 import numba
@@ -286,6 +287,28 @@ def _use_numba(backend: str, means: Tensor) -> bool:
     return backend == "numba"
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(name: str, shape: tuple, dtype) -> np.ndarray:
+    """A per-thread working array reused from view to view (contents undefined). A fresh
+    one costs its page faults every view: ~30 ms a LeRF-size view, 5-6 % of it. Only the
+    kernels' internal arrays come from here, never a result; :func:`release_scratch`
+    frees them (~250 MB a thread after a 1M-Gaussian view)."""
+    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    size = int(np.prod(shape))
+    buf = bufs.get(name)
+    if buf is None or buf.size < size or buf.dtype != np.dtype(dtype):
+        buf = np.empty(size + size // 4, dtype)  # room for the next, slightly larger view
+        bufs[name] = buf
+    return buf[:size].reshape(shape)
+
+
+def release_scratch() -> None:
+    """Free this thread's reused kernel working arrays."""
+    _SCRATCH.__dict__.pop("bufs", None)
+
+
 def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, K, width, height, eps2d, near, far,
                    ts):
     """Project with the compiled kernel, order the visible Gaussians by depth, build their
@@ -295,16 +318,27 @@ def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, 
     dt = means.dtype
     arr = lambda t: np.ascontiguousarray(t.detach().to(dt).numpy())  # noqa: E731
     f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
-    prj, depths, radii, tiles, ok = _numba.project(arr(means), arr(quats), arr(scales), arr(opacities), f64(viewmat),
-                                                   f64(K), int(width), int(height), float(eps2d), float(near),
-                                                   float(far), ts)
+    n = means.shape[0]
+    prj, depths, radii, tiles, ok = _numba.project(
+        arr(means), arr(quats), arr(scales), arr(opacities), f64(viewmat), f64(K), int(width), int(height),
+        float(eps2d), float(near), float(far), ts, _scratch("prj", (n, _numba.REC), np.float64),
+        _scratch("tiles", (n, 4), np.int32))
     tw, th = (width + ts - 1) // ts, (height + ts - 1) // ts
     order = _numba.depth_order(depths, ok)
-    rec, rtiles = _numba.records(prj, tiles, order, feats, depths, with_depth)
-    start, ids = _numba.bin_tiles(rtiles, tw, tw * th, numba.get_num_threads())
+    v = len(order)
+    rec = _scratch("rec", (v, _numba.REC + feats.shape[1] + int(with_depth)), np.float64)
+    rtiles = _scratch("rtiles", (v, 4), np.int32)
+    n_pairs = _numba.records(prj, tiles, order, feats, depths, with_depth, rec, rtiles)
+    ids = _scratch("ids", (n_pairs,), np.int32)
+    start = _numba.bin_tiles(rtiles, tw, tw * th, numba.get_num_threads(), ids)
     proj = (torch.from_numpy(np.ascontiguousarray(prj[:, :2])).to(dt), torch.from_numpy(radii),
             torch.from_numpy(depths).to(dt))
     return rec, order, start, ids, tw, th, proj
+
+
+def _work_buffers(v: int, m: int):
+    """The kernels' per-thread max weights [threads, V] and per-pair sums [M] (scratch)."""
+    return (_scratch("wmax", (numba.get_num_threads(), v), np.float64), _scratch("pair_sum", (m,), np.float64))
 
 
 def _per_gaussian(order, wmax, ids, pairs, n, dt):
@@ -330,8 +364,9 @@ def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width,
     img = np.empty((height, width, D), npdt)
     img[...] = bg.astype(npdt)
     alphas = np.zeros((height, width), npdt)
-    wmax, pairs = _numba.composite(start, ids, _numba.tile_order(tw * th), rec, D, width, height, tw, ts,
-                                   float(alpha_max), numba.get_num_threads(), bg, img, alphas)
+    wmax, pairs = _work_buffers(len(order), len(ids))
+    _numba.composite(start, ids, _numba.tile_order(tw * th), rec, D, width, height, tw, ts, float(alpha_max),
+                     numba.get_num_threads(), bg, img, alphas, wmax, pairs)
     img_t = torch.from_numpy(img)
     out_c = out_d = None
     if render_depth:
@@ -351,8 +386,9 @@ def _isolated_numba(means, quats, scales, opacities, g: Tensor, viewmat, K, widt
         means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts)
     ng = int(g.max()) + 1 if len(g) else 1
     groups = np.ascontiguousarray(g.numpy()[order], dtype=np.int32)  # by record
-    wmax, pairs = _numba.isolated(start, ids, _numba.tile_order(tw * th), rec, groups, ng, width, height, tw, ts,
-                                 float(alpha_max), float(t_stop), numba.get_num_threads())
+    wmax, pairs = _work_buffers(len(order), len(ids))
+    _numba.isolated(start, ids, _numba.tile_order(tw * th), rec, groups, ng, width, height, tw, ts, float(alpha_max),
+                    float(t_stop), numba.get_num_threads(), wmax, pairs)
     wmax_t, wsum_t = _per_gaussian(order, wmax, ids, pairs, n, dt)
     return GroupWeights(wmax_t, wsum_t, m2, radii, depths)
 

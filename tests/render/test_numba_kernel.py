@@ -16,12 +16,14 @@ from tests.render.test_rasterize import random_scene, to_t
 def _fast_flags(t, W, H, eps2d, ts=16):
     """For every (tile, Gaussian) pair: does the kernel use the factorised alpha?"""
     means, quats, scales, opac = (x.numpy() for x in t[:4])
+    n = len(means)
     prj, depths, _, tiles, ok = _numba.project(means, quats, scales, opac, t[5].numpy(), t[6].numpy(), W, H, eps2d,
-                                               0.01, 1e10, ts)
+                                               0.01, 1e10, ts, np.empty((n, _numba.REC)), np.empty((n, 4), np.int32))
     order = _numba.depth_order(depths, ok)
-    rec, rtiles = _numba.records(prj, tiles, order, np.zeros((len(means), 0)), depths, False)
+    rec, rtiles = np.empty((len(order), _numba.REC)), np.empty((len(order), 4), np.int32)
+    ids = np.empty(_numba.records(prj, tiles, order, np.zeros((n, 0)), depths, False, rec, rtiles), np.int32)
     tw = (W + ts - 1) // ts
-    start, ids = _numba.bin_tiles(rtiles, tw, tw * ((H + ts - 1) // ts), 2)
+    start = _numba.bin_tiles(rtiles, tw, tw * ((H + ts - 1) // ts), 2, ids)
     L, Cb = np.zeros(ts), np.zeros(ts)
     flags = []
     for tile in range(len(start) - 1):
@@ -75,9 +77,14 @@ def test_binning_in_parallel_chunks_gives_the_sequential_lists():
     y0 = rng.integers(0, th, v)
     rtiles = np.stack([x0, np.minimum(x0 + rng.integers(1, 4, v), tw), y0,
                        np.minimum(y0 + rng.integers(1, 4, v), th)], 1).astype(np.int32)
-    s1, i1 = _numba.bin_tiles(rtiles, tw, tw * th, 1)
+    m = int(((rtiles[:, 1] - rtiles[:, 0]) * (rtiles[:, 3] - rtiles[:, 2])).sum())
+    i1 = np.empty(m, np.int32)
+    s1 = _numba.bin_tiles(rtiles, tw, tw * th, 1, i1)
+    with pytest.raises(ValueError, match="one slot per"):
+        _numba.bin_tiles(rtiles, tw, tw * th, 1, np.empty(m - 1, np.int32))
     for chunks in (2, 5):
-        s, i = _numba.bin_tiles(rtiles, tw, tw * th, chunks)
+        i = np.full(m, -1, np.int32)
+        s = _numba.bin_tiles(rtiles, tw, tw * th, chunks, i)
         np.testing.assert_array_equal(s, s1)
         np.testing.assert_array_equal(i, i1)
     for t in (0, 17, 40):  # each tile lists its records in order, once each
@@ -117,3 +124,24 @@ def test_tiles_larger_than_the_kernel_supports_are_refused():
     means, quats, scales, opac, colors, vm, K, W, H = random_scene(0, n=10)
     with pytest.raises(ValueError, match="tile_size=64"):
         rasterize(*to_t(means, quats, scales, opac, colors, vm, K), W, H, tile_size=64, backend="numba")
+
+
+def test_results_never_share_the_reused_working_arrays(monkeypatch):
+    """The kernel reuses its working arrays from view to view: what one call returned must
+    survive the next call (a larger scene, then a smaller one)."""
+    from gaussdet.render.rasterize import release_scratch
+
+    monkeypatch.setenv("GAUSSDET_CPU_BACKEND", "numba")
+    a = to_t(*random_scene(12, n=200, dense=True))
+    b = to_t(*random_scene(13, n=80))
+    groups = torch.as_tensor(np.random.default_rng(0).integers(0, 4, 200))
+    ra = rasterize(*a[:7], 32, 32)
+    ia = isolated_group_weights(a[0], a[1], a[2], a[3], groups, a[5], a[6], 32, 32)
+    keep = [x.clone() for x in (ra.colors, ra.alphas, ra.max_weight, ra.sum_weight, ra.means2d, ia.max_weight)]
+    rasterize(*b[:7], 32, 32)
+    isolated_group_weights(b[0], b[1], b[2], b[3], groups[:80], b[5], b[6], 32, 32)
+    for x, y in zip(keep, (ra.colors, ra.alphas, ra.max_weight, ra.sum_weight, ra.means2d, ia.max_weight)):
+        assert torch.equal(x, y)
+    release_scratch()
+    again = rasterize(*a[:7], 32, 32)
+    assert torch.equal(again.colors, ra.colors) and torch.equal(again.sum_weight, ra.sum_weight)
