@@ -381,6 +381,40 @@ def _tile(t, tw, ts, width, height):
 
 
 @nb.njit(cache=True, inline="always")
+def _tile_start(ts, x_lo, x_hi, y_lo, y_hi):
+    """A tile's transmittance [ts, ts] (< 0: finished, |T| final; padding starts finished),
+    its unfinished pixels per row and in all."""
+    T = np.full((ts, ts), -1.0)
+    rowleft = np.zeros(ts, np.int64)
+    for r in range(y_hi - y_lo):
+        for q in range(x_hi - x_lo):
+            T[r, q] = 1.0
+        rowleft[r] = x_hi - x_lo
+    return T, rowleft, (y_hi - y_lo) * (x_hi - x_lo)
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def _blend_row(Trow, al, wrow, bestv, uts):
+    """Composite one row of alphas front to back into the row's transmittance: wrow gets
+    the weights, bestv their running max per lane. Returns (sum of the weights, pixels
+    newly finished)."""
+    tr = 0.0
+    kr = 0
+    for q in range(np.uint64(0), uts):
+        a_ = al[q]
+        Tp = Trow[q]
+        nT = Tp * (1.0 - a_)
+        kill = nT <= T_MIN  # also every finished pixel (Tp < 0)
+        w = 0.0 if kill else a_ * Tp
+        Trow[q] = -abs(Tp) if kill else nT
+        kr += 1 if (kill & (Tp > 0.0)) else 0
+        bestv[q] = w if w > bestv[q] else bestv[q]  # a select: max() stops vectorisation
+        tr += w
+        wrow[q] = w
+    return tr, kr
+
+
+@nb.njit(cache=True, inline="always")
 def _best(bestv, ts):
     best = 0.0
     for q in range(ts):
@@ -412,13 +446,7 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
             continue
         tid = nb.get_thread_id()
         x_lo, y_lo, x_hi, y_hi = _tile(t, tw, ts, width, height)
-        T = np.full((ts, ts), -1.0)  # < 0: finished (|T| is final); padding starts finished
-        rowleft = np.zeros(ts, np.int64)
-        for r in range(y_hi - y_lo):
-            for q in range(x_hi - x_lo):
-                T[r, q] = 1.0
-            rowleft[r] = x_hi - x_lo
-        left = (y_hi - y_lo) * (x_hi - x_lo)
+        T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
         acc = np.zeros((D if D < WIDE else 0, ts, ts))
         acc_wide = np.zeros((ts, ts, D if D >= WIDE else 0))
         al = np.zeros(ts)
@@ -444,20 +472,7 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
                     R, P = _skip_row(fast, rec, g, ts, L, Cb, R, P)
                     continue
                 R, P = _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max)
-                Trow = T[r]
-                tr = 0.0
-                kr = 0
-                for q in range(np.uint64(0), uts):
-                    a_ = al[q]
-                    Tp = Trow[q]
-                    nT = Tp * (1.0 - a_)
-                    kill = nT <= T_MIN  # also every finished pixel (Tp < 0)
-                    w = 0.0 if kill else a_ * Tp
-                    Trow[q] = -abs(Tp) if kill else nT
-                    kr += 1 if (kill & (Tp > 0.0)) else 0
-                    bestv[q] = w if w > bestv[q] else bestv[q]  # a select: max() stops vectorisation
-                    tr += w
-                    wrow[q] = w
+                tr, kr = _blend_row(T[r], al, wrow, bestv, uts)
                 rowleft[r] -= kr
                 killed += kr
                 tot += tr
@@ -601,15 +616,10 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
         if s == e:
             continue
         x_lo, y_lo, x_hi, y_hi = _tile(t, tw, ts, width, height)
-        T = np.full((ts, ts), -1.0)
-        rowleft = np.zeros(ts, np.int64)
-        for r in range(y_hi - y_lo):
-            for q in range(x_hi - x_lo):
-                T[r, q] = 1.0
-            rowleft[r] = x_hi - x_lo
-        left = (y_hi - y_lo) * (x_hi - x_lo)
+        T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
         al = np.zeros(ts)
         wrow = np.zeros(ts)
+        bestv = np.zeros(ts)  # unused here
         L = np.zeros(ts)
         Cb = np.zeros(ts)
         pos = offsets[t] if write else 0
@@ -627,17 +637,7 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
                     R, P = _skip_row(fast, rec, g, ts, L, Cb, R, P)
                     continue
                 R, P = _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max)
-                Trow = T[r]
-                kr = 0
-                for q in range(np.uint64(0), uts):
-                    a_ = al[q]
-                    Tp = Trow[q]
-                    nT = Tp * (1.0 - a_)
-                    kill = nT <= T_MIN
-                    w = 0.0 if kill else a_ * Tp
-                    Trow[q] = -abs(Tp) if kill else nT
-                    kr += 1 if (kill & (Tp > 0.0)) else 0
-                    wrow[q] = w
+                _, kr = _blend_row(T[r], al, wrow, bestv, uts)
                 rowleft[r] -= kr
                 left -= kr
                 for q in range(q0, q1):
