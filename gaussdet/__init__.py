@@ -12,23 +12,33 @@ The Python API::
 
 __version__ = "0.1.0"
 
-from gaussdet.config import DetectorConfig, MaskConfig, RunConfig  # noqa: E402
-from gaussdet.errors import ConfigError, GaussDetError  # noqa: E402
-from gaussdet.grouping.build import GroupingConfig  # noqa: E402
-from gaussdet.grouping.cluster import ClusterConfig  # noqa: E402
-from gaussdet.grouping.features import FeatureConfig  # noqa: E402
-from gaussdet.grouping.groups import Groups  # noqa: E402
-from gaussdet.io.cameras import Camera  # noqa: E402
-from gaussdet.io.detections import Detections, read_coco  # noqa: E402
-from gaussdet.io.gaussians import GaussianModel, read_ply  # noqa: E402
-from gaussdet.io.scene import Scene, SceneConfig, open_scene  # noqa: E402
-from gaussdet.pipeline import Pipeline, RunResult, Selection  # noqa: E402
-from gaussdet.query.score import QueryConfig  # noqa: E402
-from gaussdet.store import RunStore  # noqa: E402
-from gaussdet.vasd.stats import VASDConfig  # noqa: E402
+# The package face is lazy: ``import gaussdet`` (and the command line, which imports it)
+# loads no torch, scikit-learn or numba until a public name is first used.
+_PUBLIC = {
+    "DetectorConfig": "gaussdet.config", "MaskConfig": "gaussdet.config", "RunConfig": "gaussdet.config",
+    "ConfigError": "gaussdet.errors", "GaussDetError": "gaussdet.errors",
+    "GroupingConfig": "gaussdet.grouping.build", "ClusterConfig": "gaussdet.grouping.cluster",
+    "FeatureConfig": "gaussdet.grouping.features", "Groups": "gaussdet.grouping.groups",
+    "Camera": "gaussdet.io.cameras", "Detections": "gaussdet.io.detections", "read_coco": "gaussdet.io.detections",
+    "GaussianModel": "gaussdet.io.gaussians", "read_ply": "gaussdet.io.gaussians",
+    "Scene": "gaussdet.io.scene", "SceneConfig": "gaussdet.io.scene", "open_scene": "gaussdet.io.scene",
+    "Pipeline": "gaussdet.pipeline", "RunResult": "gaussdet.pipeline", "Selection": "gaussdet.pipeline",
+    "QueryConfig": "gaussdet.query.score", "RunStore": "gaussdet.store", "VASDConfig": "gaussdet.vasd.stats",
+}
 
-__all__ = [
-    "Camera", "ClusterConfig", "ConfigError", "DetectorConfig", "Detections", "FeatureConfig", "GaussDetError",
-    "GaussianModel", "Groups", "GroupingConfig", "MaskConfig", "Pipeline", "QueryConfig", "RunConfig", "RunResult",
-    "RunStore", "Scene", "SceneConfig", "Selection", "VASDConfig", "__version__", "open_scene", "read_coco", "read_ply",
-]
+__all__ = sorted([*_PUBLIC, "__version__"])
+
+
+def __getattr__(name: str):
+    mod = _PUBLIC.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'gaussdet' has no attribute '{name}'")
+    import importlib
+
+    value = getattr(importlib.import_module(mod), name)
+    globals()[name] = value  # resolved once
+    return value
+
+
+def __dir__():
+    return __all__

@@ -35,6 +35,7 @@ from gaussdet.pipeline import Pipeline
 from gaussdet.store import digest
 from gaussdet.utils.atomic import save_npy, write_json, write_text
 from gaussdet.utils.threads import set_threads
+from gaussdet.utils.log import Messages
 
 TRUTH_KEYS = ("lerf_labels", "ref_annotations", "scannet_gt", "scannet_classes")
 # Options whose values are paths: read relative to the manifest's folder.
@@ -192,7 +193,7 @@ class BatchJob:
 
 
 def run_batch(jobs: list[BatchJob], root: str | os.PathLike, ray_address: str | None = None, retries: int = 1,
-              cpus_per_scene: float = 1.0, progress: bool = True, log=print) -> dict:
+              cpus_per_scene: float = 1.0, progress: bool = True, log=None) -> dict:
     """Run every job into ``root/<name>`` (skipping finished ones) and write the summary.
 
     ``ray_address``: None runs the scenes one after another here; ``"local"`` starts a
@@ -214,7 +215,7 @@ def run_batch(jobs: list[BatchJob], root: str | os.PathLike, ray_address: str | 
         else:
             todo.append(j)
     if todo:
-        log(f"batch: {len(todo)} of {len(jobs)} scenes to run"
+        Messages(log).info(f"batch: {len(todo)} of {len(jobs)} scenes to run"
             + (f" ({len(jobs) - len(todo)} finished before)" if len(todo) < len(jobs) else "")
             + (f", on Ray ({ray_address})" if ray_address else ", one after another"))
     if ray_address and todo:

@@ -12,42 +12,22 @@ import json
 import signal
 import sys
 import time
-from dataclasses import asdict, replace
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from gaussdet import __version__
-from gaussdet import eval as ev
-from gaussdet.batch import BatchJob, import_ray, load_manifest, run_batch
-from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
-from gaussdet.demo import run_demo
-from gaussdet.detect import available_detectors, detect_scene
-from gaussdet.detect.base import dropped_reasons, request_bound_line
 from gaussdet.errors import GaussDetError
-from gaussdet.grouping import importers
-from gaussdet.grouping.build import GroupingConfig, build_groups, write_group_ply
-from gaussdet.grouping.cluster import ClusterConfig
-from gaussdet.grouping.features import FeatureConfig
-from gaussdet.grouping.groups import save_groups
-from gaussdet.io.detections import write_coco
-from gaussdet.io.info import scene_info
-from gaussdet.io.scene import SceneConfig, open_scene
-from gaussdet.labelmap import build_label_map, label_map_image
-from gaussdet.masks import load_masks
-from gaussdet.masks.importer import import_language_features
-from gaussdet.distributed import detect_scene_ray, write_masks_ray
-from gaussdet.pipeline import Pipeline, build_detector, check_mask_source, resolve_device, write_masks
-from gaussdet.query.score import QueryConfig
-from gaussdet.render.alignment import alignment_check
-from gaussdet.render.view import render_view, scene_tensors, to_uint8
-from gaussdet.store import Fingerprints, array_digest, digest
-from gaussdet.synth.scene import PRESETS, make_scene
-from gaussdet.synth.write import write_scene
-from gaussdet.utils.atomic import save_png
-from gaussdet.utils.threads import set_threads
-from gaussdet.vasd.repair import RepairConfig
-from gaussdet.vasd.stats import VASDConfig
+
+if TYPE_CHECKING:
+    from gaussdet.batch import BatchJob
+    from gaussdet.config import DetectorConfig, RunConfig
+    from gaussdet.io.scene import SceneConfig
+
+# Parsing and --help import nothing heavy (no torch, numpy, scikit-learn or numba): each
+# command imports what it uses when it runs. These two lists are the registry's and the
+# synthetic presets' names; tests/test_cli_startup.py checks they stay equal.
+DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "simulated", "yolo-world")
+SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered")
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -81,6 +61,8 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
 
 
 def _scene_config(args) -> SceneConfig:
+    from gaussdet.io.scene import SceneConfig
+
     return SceneConfig(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
                        dataparser_transforms=args.dataparser_transforms, gsplat_normalize=args.gsplat_normalize,
                        downscale=args.downscale, drop_invalid=args.drop_invalid)
@@ -99,12 +81,17 @@ def _clean(v):
 
 # ---------------------------------------------------------------------------------------
 def cmd_info(args) -> int:
+    from gaussdet.io.info import scene_info
+    from gaussdet.io.scene import open_scene
+
     scene = open_scene(_scene_config(args))
     info = scene_info(scene)
     names = [c.name for c in scene.cameras]
     info["cameras"] = names[:5] + (["..."] if len(names) > 5 else [])
     warnings = []
     if scene.cameras and not args.no_check:
+        from gaussdet.render.alignment import alignment_check  # the renderer: only with cameras
+
         chk = alignment_check(scene)
         warnings = chk.pop("warnings")
         info["alignment"] = _clean(chk)
@@ -132,6 +119,12 @@ def cmd_info(args) -> int:
 
 
 def cmd_render(args) -> int:
+    import torch
+
+    from gaussdet.io.scene import open_scene
+    from gaussdet.render.view import render_view, scene_tensors, to_uint8
+    from gaussdet.utils.atomic import save_png
+
     scene = open_scene(_scene_config(args))
     if not scene.cameras:
         raise GaussDetError("scene has no cameras", args.scene)
@@ -154,6 +147,9 @@ def cmd_render(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    from gaussdet.synth.scene import PRESETS, make_scene
+    from gaussdet.synth.write import write_scene
+
     if args.preset not in PRESETS:
         raise GaussDetError(f"unknown preset '{args.preset}' (choose from {', '.join(PRESETS)})")
     scene = make_scene(args.preset, args.seed)
@@ -164,6 +160,8 @@ def cmd_synth(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    from gaussdet import eval as ev
+
     if args.benchmark == "lerf-ovs":
         res = ev.evaluate_lerf_ovs(args.pred, args.labels, args.scores)
         rows = [(it.get("scene", ""), it["frame"], it["query"], it["iou"]) for it in res["items"]]
@@ -211,6 +209,12 @@ def _prompts(args) -> list[str]:
 
 
 def cmd_masks(args) -> int:
+    from gaussdet.config import MaskConfig
+    from gaussdet.io.scene import open_scene
+    from gaussdet.masks import load_masks
+    from gaussdet.masks.importer import import_language_features
+    from gaussdet.pipeline import check_mask_source, write_masks
+
     scene = open_scene(_scene_config(args))
     out = Path(args.out)
     if args.import_dir:
@@ -220,6 +224,8 @@ def cmd_masks(args) -> int:
         return 0
     cfg = MaskConfig(source=args.source, checkpoint=args.checkpoint, model_type=args.model_type, device=args.device)
     if args.ray:
+        from gaussdet.distributed import write_masks_ray
+
         check_mask_source(scene, cfg)
         write_masks_ray(scene, cfg, out, args.ray, workers=args.workers, cpus=args.cpus_per_worker)
     else:
@@ -229,6 +235,16 @@ def cmd_masks(args) -> int:
 
 
 def cmd_group(args) -> int:
+    from dataclasses import asdict
+
+    from gaussdet.grouping import importers
+    from gaussdet.grouping.build import GroupingConfig, build_groups, write_group_ply
+    from gaussdet.grouping.cluster import ClusterConfig
+    from gaussdet.grouping.features import FeatureConfig
+    from gaussdet.grouping.groups import save_groups
+    from gaussdet.io.scene import open_scene
+    from gaussdet.store import Fingerprints, array_digest, digest
+
     scene = open_scene(_scene_config(args))
     out = Path(args.out)
     n = len(scene.gaussians)
@@ -261,6 +277,8 @@ def cmd_group(args) -> int:
 
 
 def _detector_config(args, **files) -> DetectorConfig:
+    from gaussdet.config import DetectorConfig
+
     device = None if args.device in (None, "auto") else args.device  # the model's device follows the run's
     return DetectorConfig(name=args.detector, model=args.model, endpoint=args.endpoint, api_key=args.api_key,
                           threshold=args.threshold, text_threshold=args.text_threshold, nms_iou=args.nms_iou,
@@ -269,16 +287,26 @@ def _detector_config(args, **files) -> DetectorConfig:
 
 
 def cmd_detect(args) -> int:
+    from gaussdet.detect import detect_scene
+    from gaussdet.detect.base import dropped_reasons, request_bound_line
+    from gaussdet.io.detections import write_coco
+    from gaussdet.io.scene import open_scene
+    from gaussdet.labelmap import build_label_map, label_map_image
+    from gaussdet.pipeline import build_detector, resolve_device
+    from gaussdet.utils.atomic import save_png
+
     prompts = _prompts(args)
     if not prompts:
         raise GaussDetError("no prompts (give --prompts \"a;b;c\" or --prompts-file)")
     if not args.detector:
-        raise GaussDetError(f"give --detector ({', '.join(available_detectors())})")
+        raise GaussDetError(f"give --detector ({', '.join(DETECTOR_NAMES)})")
     resolve_device(args.device)  # a missing CUDA device is one line, before any model loads
     dcfg = _detector_config(args)
     scene = open_scene(_scene_config(args))
     cache = Path(args.cache) if args.cache else Path(args.out).with_suffix("").parent / ".gaussdet_detect_cache"
     if args.ray:  # the models load on the workers, not here
+        from gaussdet.distributed import detect_scene_ray
+
         if dcfg.name != "simulated":
             scene.check_images()
         det = detect_scene_ray(scene, dcfg, prompts, cache, args.ray, workers=args.workers,
@@ -313,6 +341,15 @@ def cmd_detect(args) -> int:
 
 def run_config(args) -> RunConfig:
     """The :class:`RunConfig` of ``gaussdet run``'s arguments."""
+    from dataclasses import replace
+
+    from gaussdet.config import MaskConfig, RunConfig
+    from gaussdet.grouping.build import GroupingConfig
+    from gaussdet.grouping.features import FeatureConfig
+    from gaussdet.query.score import QueryConfig
+    from gaussdet.vasd.repair import RepairConfig
+    from gaussdet.vasd.stats import VASDConfig
+
     labels = _split(args.labels)
     ks = (args.topk,) if args.topk is not None else VASDConfig().ks
     cfg = RunConfig(
@@ -345,6 +382,9 @@ def run_config(args) -> RunConfig:
 
 
 def cmd_run(args) -> int:
+    from gaussdet.io.scene import open_scene
+    from gaussdet.pipeline import Pipeline
+
     cfg = run_config(args)
     _check_run(cfg)
     _threads(args.threads)
@@ -364,6 +404,8 @@ class _ManifestParser(argparse.ArgumentParser):
 
 
 def _threads(n: int | None) -> None:
+    from gaussdet.utils.threads import set_threads
+
     if n is not None and n < 1:
         raise GaussDetError(f"--threads must be >= 1, got {n}")
     set_threads(n)
@@ -377,6 +419,8 @@ def _check_run(cfg: RunConfig) -> None:
 def batch_jobs(manifest: str | Path, root: str | Path) -> list[BatchJob]:
     """The jobs of a manifest: each scene's options parsed exactly as ``gaussdet run``'s
     (an unknown key or a bad value is one line naming the manifest and the scene)."""
+    from gaussdet.batch import BatchJob, load_manifest
+
     rp = _ManifestParser(prog="gaussdet run", add_help=False, allow_abbrev=False)
     _run_options(rp)
     known = {o[2:].replace("-", "_") for a in rp._actions for o in a.option_strings}
@@ -398,6 +442,8 @@ def batch_jobs(manifest: str | Path, root: str | Path) -> list[BatchJob]:
 
 
 def cmd_batch(args) -> int:
+    from gaussdet.batch import import_ray, run_batch
+
     jobs = batch_jobs(args.manifest, args.out)
     if args.ray:
         import_ray()  # a missing extra is one line, before any scene runs
@@ -418,6 +464,8 @@ def cmd_batch(args) -> int:
 
 
 def cmd_query(args) -> int:
+    from gaussdet.pipeline import Pipeline
+
     pipe = Pipeline.open(args.out, query_overrides={"select_threshold": args.threshold} if args.threshold is not None
                          else None, device=args.device)
     results = {}
@@ -446,13 +494,15 @@ def cmd_view(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from gaussdet.demo import run_demo
+
     run_demo(args.out, preset=args.preset, seed=args.seed)
     return 0
 
 
 # ---------------------------------------------------------------------------------------
 def _det_opts(p):
-    p.add_argument("--detector", choices=available_detectors(), help="the 2D detector backend")
+    p.add_argument("--detector", choices=DETECTOR_NAMES, help="the 2D detector backend")
     p.add_argument("--model", help="weights: a local path or a hub name (default: the backend's)")
     p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai)")
     p.add_argument("--api-key", help="bearer token for --endpoint (or $GAUSSDET_API_KEY; never saved)")
@@ -550,7 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _sub(sub, "synth", "make a synthetic benchmark scene with ground truth",
              "gaussdet synth scenes/small --preset small --seed 0")
     p.add_argument("out", help="output folder")
-    p.add_argument("--preset", default="small", choices=list(PRESETS))
+    p.add_argument("--preset", default="small", choices=list(SYNTH_PRESETS))
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_synth)
 
@@ -661,7 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _sub(sub, "demo", "the whole pipeline on a built-in synthetic scene, with a report", "gaussdet demo")
     p.add_argument("--out", default="gaussdet-demo", help="output folder")
-    p.add_argument("--preset", default="small", choices=list(PRESETS))
+    p.add_argument("--preset", default="small", choices=list(SYNTH_PRESETS))
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
     return ap
@@ -669,6 +719,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from gaussdet.utils.log import cli_handler
+
+    cli_handler()  # the package's messages on stdout, warnings prefixed, as the CLI has always shown them
     if hasattr(signal, "SIGXFSZ"):  # a file-size limit: the write fails with EFBIG and is reported
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:

@@ -45,6 +45,7 @@ from gaussdet.synth.sources import load_gt, simulated_masks
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
+from gaussdet.utils.log import Messages
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
@@ -112,12 +113,13 @@ class Pipeline:
 
     def __init__(self, scene: Scene, config: RunConfig, out, *, groups: Groups | np.ndarray | None = None,
                  detections: Detections | None = None, referring_detections: Detections | None = None,
-                 progress: bool = True, log=print, record: bool = True):
+                 progress: bool = True, log=None, record: bool = True):
         self.scene = scene
         self.config = config.with_scene(scene.source)
         self.store = out if isinstance(out, RunStore) else RunStore(out, log)
         self.progress = progress
-        self.log = log
+        self.log = log  # None: the 'gaussdet' logger (gaussdet.utils.log)
+        self.msg = Messages(log)
         self.device = resolve_device(self.config.device)
         self.timings: dict[str, float] = {}
         self._tensors: SceneTensors | None = None
@@ -133,7 +135,7 @@ class Pipeline:
         if record:
             if not self.store.has_config():  # once per OUT: warn about misaligned cameras
                 for w in alignment_check(self.scene)["warnings"]:
-                    self.log(f"warning: {w}")
+                    self.msg.warning(w)
             dropped = {k: self._given[k].info.get("dropped_on_load") for k in self._given
                        if self._given[k] is not None and self._given[k].info.get("dropped_on_load")}
             self.store.save_config(self.config, {"boxes dropped on load": dropped} if dropped else None)
@@ -144,7 +146,7 @@ class Pipeline:
         """The pipeline of a processed OUT folder, its scene opened again from run.json
         (or given), for answering queries. ``query_overrides``: QueryConfig fields;
         ``device``: where to compute now (default: the run's)."""
-        store = out if isinstance(out, RunStore) else RunStore(out, kw.get("log", print))
+        store = out if isinstance(out, RunStore) else RunStore(out, kw.get("log"))
         cfg = store.load_config()
         if device is not None:
             cfg = replace(cfg, device=device)
@@ -225,7 +227,7 @@ class Pipeline:
             self._given[kind] = read_coco(self._given_path(kind))
             dropped = self._given[kind].info.get("dropped_on_load", {})
             if dropped:
-                self.log(f"warning: {self._given_path(kind)}: dropped {sum(dropped.values())} boxes on load "
+                self.msg.warning(f"{self._given_path(kind)}: dropped {sum(dropped.values())} boxes on load "
                          f"({dropped_reasons(dropped)})")
         return self._given[kind]
 
@@ -323,21 +325,21 @@ class Pipeline:
         if det is not None:
             return det
         if announce:
-            self.log(f"detecting {what} with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
+            self.msg.info(f"detecting {what} with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
                      f"on {len(self.scene.cameras)} views")
         if det_obj.simulated:
-            self.log(f"detections ({what}): SIMULATED detector from the synthetic ground truth (not a real model)")
+            self.msg.warning(f"detections ({what}): SIMULATED detector from the synthetic ground truth (not a real model)")
         else:
             self.scene.check_images()
         bound = request_bound_line(det_obj, len(self.scene.cameras), prompts)
         if bound:
-            self.log(f"detections ({what}): {bound}")
+            self.msg.info(f"detections ({what}): {bound}")
         t = time.perf_counter()
         det = detect_scene(self.scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
                            batch_size=self.config.detector.batch_size)
         dropped = det.info.get("dropped", {})
         if dropped:
-            self.log(f"detections ({what}): dropped {sum(dropped.values())} bad boxes ({dropped_reasons(dropped)})")
+            self.msg.warning(f"detections ({what}): dropped {sum(dropped.values())} bad boxes ({dropped_reasons(dropped)})")
         self._time("detection", t)
         self.store.save_detections(path, det)
         self.store.finish(st)
@@ -391,7 +393,7 @@ class Pipeline:
         for lv, vs in stats.items():
             new = split_groups(vs.group_ids, gaussian_votes(vs, det), means, rc)
             out[lv] = repaired_stats(vs, new)
-            self.log(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
+            self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
         self._time("group_repair", t)
         self._repaired = (stats, out)
         return out
@@ -447,7 +449,7 @@ class Pipeline:
         except GaussDetError:
             if not allow_empty:
                 raise
-            self.log(f"warning: no instance group supports '{text}'; its masks are empty")
+            self.msg.warning(f"no instance group supports '{text}'; its masks are empty")
             n = len(self.scene.gaussians)
             return QueryResult(text, np.zeros(n, np.float32), np.zeros(n, bool), {})
 
@@ -606,11 +608,11 @@ def check_mask_source(scene: Scene, cfg: MaskConfig) -> None:
         scene.check_images()
 
 
-def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress: bool = True, log=print) -> Path:
+def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress: bool = True, log=None) -> Path:
     """Make 2D instance masks for every view with ``cfg.source`` into ``out_dir``."""
     check_mask_source(scene, cfg)
     if cfg.source == "simulated":
-        log("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
+        Messages(log).warning("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
         return simulated_masks(scene.root, out_dir, seed=seed, progress=progress)
     if cfg.source == "classical":
         return write_classical_masks(scene, out_dir, progress=progress)

@@ -48,6 +48,7 @@ from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json, writ
 from gaussdet.utils.names import query_filename
 from gaussdet.vasd.stats import ViewStats, load_view_stats, save_view_stats
 from gaussdet.vasd.vasd import VASD
+from gaussdet.utils.log import Messages
 
 _CHUNK = 1 << 22
 
@@ -143,9 +144,10 @@ class Stage:
 class RunStore:
     """The OUT folder of one run. ``log`` receives warnings (damaged artifacts)."""
 
-    def __init__(self, out: str | os.PathLike, log=print):
+    def __init__(self, out: str | os.PathLike, log=None):
         self.out = Path(out)
         self.log = log
+        self.msg = Messages(log)
         if self.out.exists() and not self.out.is_dir():
             raise GaussDetError("the output folder is an existing file, not a folder", self.out)
         try:
@@ -183,7 +185,7 @@ class RunStore:
         self.fingerprints.flush()
 
     def _damaged(self, path: Path, err) -> None:
-        self.log(f"warning: {path}: damaged or foreign artifact ({err}); recomputing it")
+        self.msg.warning(f"{path}: damaged or foreign artifact ({err}); recomputing it")
 
     # -- run.json --------------------------------------------------------------------------
     @property

@@ -11,6 +11,9 @@ UPPER = ("gaussdet.pipeline", "gaussdet.eval", "gaussdet.cli", "gaussdet.store",
          "gaussdet.viewer", "gaussdet.batch", "gaussdet.distributed")
 # Imported inside functions on purpose: optional extras (and viser behind `gaussdet view`).
 OPTIONAL = {"transformers", "ultralytics", "segment_anything", "gsplat", "viser", "gaussdet.viewer", "ray"}
+# The command layer and the package face import per command / on first use (#25: --help
+# must not load torch); every other module keeps its imports at the top.
+LAZY = {"gaussdet.cli", "gaussdet"}
 
 
 def _module(p: Path) -> str:
@@ -85,5 +88,5 @@ def test_no_import_cycles():
 
 def test_function_level_imports_are_optional_dependencies():
     bad = [(mod, m) for mod, (_, inner) in _imports().items() for m in inner
-           if m.split(".")[0] not in OPTIONAL and m not in OPTIONAL]
+           if m.split(".")[0] not in OPTIONAL and m not in OPTIONAL and mod not in LAZY]
     assert not bad, bad

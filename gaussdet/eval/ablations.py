@@ -115,5 +115,5 @@ def run_variants(pipe: Pipeline, views: list[str], out_root: str | Path, lerf_la
             entry["ref_lerf_miou"] = r["miou"]
             entry["ref_lerf_miou_refersplat"] = r["miou_refersplat"]
         report[name] = entry
-        pipe.log(f"variant {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in entry.items()))
+        pipe.msg.info(f"variant {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in entry.items()))
     return report

@@ -48,9 +48,29 @@ image regions even out.
 from __future__ import annotations
 
 import math
+import os
 
 import numba as nb
 import numpy as np
+
+# Where the compiled kernels are cached: $NUMBA_CACHE_DIR when set (numba's own rule), else
+# a user cache folder rather than the package's __pycache__, so a read-only install (a
+# system site-packages, a container image) still compiles once, not on every run. numba
+# picks a function's cache folder when it is decorated, so the setting is held only while
+# this module's kernels are decorated and restored at its end (other numba users unchanged).
+_NUMBA_CACHE_DIR = nb.config.CACHE_DIR
+
+
+def kernel_cache_dir() -> str:
+    """The folder the kernels are cached in (``$NUMBA_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/gaussdet/numba``, default ``~/.cache/gaussdet/numba``)."""
+    if _NUMBA_CACHE_DIR:
+        return _NUMBA_CACHE_DIR
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "gaussdet", "numba")
+
+
+nb.config.CACHE_DIR = kernel_cache_dir()
 
 ALPHA_MIN = 1.0 / 255.0
 T_MIN = 1e-4
@@ -679,3 +699,6 @@ def sum_pairs(ids, pair_sum, n):
 def tile_order(n_tiles: int) -> np.ndarray:
     """A fixed shuffled visiting order of the tiles (balances the threads)."""
     return np.random.default_rng(0).permutation(n_tiles).astype(np.int64)
+
+
+nb.config.CACHE_DIR = _NUMBA_CACHE_DIR  # see the top of the module

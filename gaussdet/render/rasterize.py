@@ -24,6 +24,7 @@ from torch import Tensor
 from gaussdet.render import _numba, gsplat_backend
 from gaussdet.render._project import Projection, project
 from gaussdet.render._raster import build_rows, composite, tiles_to_image
+from gaussdet.utils.log import logger
 
 
 @dataclass
@@ -113,6 +114,7 @@ def rasterize(
             return RenderOutput(c, a, None, m2, r, d, wmax, wsum)
     with torch.no_grad():
         if _use_numba(backend, means):
+            _announce_compile("render")
             return _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width, height, eps2d,
                                     near_plane, far_plane, tile_size or 16, alpha_max, background, render_depth)
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
@@ -183,6 +185,7 @@ def isolated_group_weights(
         g = group_ids.long()
         g = torch.where(g < 0, g.max().clamp_min(0) + 1, g) if len(g) else g
         if _use_numba(backend, means):
+            _announce_compile("isolated")
             return _isolated_numba(means, quats, scales, opacities, g, viewmat, K, width, height, eps2d, near_plane,
                                    far_plane, tile_size or 16, alpha_max, min_weight)
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
@@ -229,6 +232,7 @@ def pixel_weights(
     n = means.shape[0]
     with torch.no_grad():
         if _use_numba(backend, means):
+            _announce_compile("pixel_weights")
             return _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, height, eps2d,
                                         near_plane, far_plane, tile_size or 16, alpha_max, min_weight)
         proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
@@ -285,6 +289,47 @@ def _use_numba(backend: str, means: Tensor) -> bool:
             raise ValueError(f"${CPU_BACKEND_ENV} must be 'numba' or 'torch', got '{choice}'")
         return choice == "numba"
     return backend == "numba"
+
+
+# What each kernel takes to compile on first use (seconds, the 2-core development machine
+# idle: benchmarks/results/compile.json); the inputs of the one-line notice below.
+_COMPILE_S = {"project": 8.0, "_fix_runs": 0.4, "records": 1.9, "bin_tiles": 5.4, "composite": 23.3,
+              "per_gaussian": 1.1, "sum_pairs": 0.3, "isolated": 13.3, "pixel_pairs": 14.8}
+_PREPARE = ("project", "_fix_runs", "records", "bin_tiles")
+_KERNEL_SETS = {
+    "render": (_PREPARE + ("composite", "per_gaussian", "sum_pairs"), "the CPU renderer"),
+    "isolated": (_PREPARE + ("isolated", "per_gaussian", "sum_pairs"), "the CPU renderer's isolated-groups pass"),
+    "pixel_weights": (_PREPARE + ("pixel_pairs",), "the CPU renderer's pixel weights"),
+}
+_ANNOUNCED: set[str] = set()
+
+
+def _announce_compile(kind: str) -> None:
+    """One line before a compile the user waits for: once per kernel set and process, only
+    when some of its kernels are neither compiled here nor in numba's on-disk cache."""
+    if kind in _ANNOUNCED:
+        return
+    _ANNOUNCED.add(kind)
+    names, what = _KERNEL_SETS[kind]
+    todo = [n for n in names if not kernel_cached(getattr(_numba, n))]
+    if todo:
+        secs = max(1, round(sum(_COMPILE_S.get(n, 1.0) for n in todo)))
+        logger.warning(f"compiling {what} (first use, about {secs} s; cached after in {_numba.kernel_cache_dir()})",
+                       extra={"notice": True})
+
+
+def kernel_cached(dispatcher) -> bool:
+    """Whether a numba kernel will run without compiling: compiled in this process, or
+    its on-disk cache index holds an entry for this CPU (numba's own index, read through
+    its cache object; on a numba whose internals differ, assume cached and stay quiet)."""
+    if dispatcher.signatures:
+        return True
+    try:
+        index = dispatcher._cache._cache_file._load_index()
+        magic = dispatcher.targetctx.codegen().magic_tuple()
+        return any(key[1] == magic for key in index)
+    except Exception:  # noqa: BLE001 - private numba API: never fail a render over a notice
+        return True
 
 
 _SCRATCH = threading.local()
@@ -354,7 +399,8 @@ def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width,
     dt = means.dtype
     npdt = torch.empty(0, dtype=dt).numpy().dtype
     n = means.shape[0]
-    feats = np.zeros((n, 0)) if colors is None else np.ascontiguousarray(colors.detach().numpy())
+    # float64 features whatever the colours' dtype: one compiled signature of records()
+    feats = np.zeros((n, 0)) if colors is None else np.ascontiguousarray(colors.detach().numpy(), dtype=np.float64)
     rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(
         means, quats, scales, opacities, feats, render_depth, viewmat, K, width, height, eps2d, near, far, ts)
     D = rec.shape[1] - _numba.REC

@@ -26,6 +26,7 @@ from gaussdet.render._project import quat_to_rotmat
 from gaussdet.render.view import render_view, to_uint8
 from gaussdet.synth.shapes import rotmat_to_quat
 from gaussdet.utils.atomic import save_png
+from gaussdet.utils.log import Messages
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the file backend)
@@ -61,12 +62,13 @@ def rotmat_wxyz(R: np.ndarray) -> np.ndarray:
 
 class GaussDetViewer:
     def __init__(self, out: str | Path, host: str = "127.0.0.1", port: int = 8080, max_splats: int = 1_000_000,
-                 log=print, device: str | None = None):
+                 log=None, device: str | None = None):
         try:
             import viser
         except ImportError:
             raise GaussDetError("the viewer needs viser: pip install 'gaussdet[viewer]'") from None
-        self.log = log
+        self.msg = Messages(log)
+        self.log = self.msg.info
         t0 = time.perf_counter()
         self.pipe = Pipeline.open(out, log=self._status_log, device=device)
         self.out = Path(out)
