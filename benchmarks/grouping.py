@@ -45,7 +45,7 @@ def quality(groups_levels, gt, seen) -> dict:
     return out
 
 
-def run(preset: str, iterations: int, noise_levels, seed: int = 0) -> dict:
+def run(preset: str, iterations: int, noise_levels, seed: int = 0, reference: bool = False) -> dict:
     from gaussdet.grouping.cluster import ClusterConfig, group_gaussians
     from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights
     from gaussdet.io.scene import load_scene
@@ -80,8 +80,18 @@ def run(preset: str, iterations: int, noise_levels, seed: int = 0) -> dict:
             g = group_gaussians(f, W, tg, lv, False, ClusterConfig(), progress=False)
             t_cluster = time.perf_counter() - t
             gf = group_gaussians(f, W, tg, lv, False, ClusterConfig(group_assignment="feature"), progress=False)
-            seen = sum(torch.sparse.mm(w.Wt, torch.ones(w.shape[0], 1))[:, 0] for w in W).numpy() > 0.05
+            seen = sum(w.backproject(torch.ones(w.shape[0], 1))[:, 0] for w in W).numpy() > 0.05
+            ref = None
+            if reference:  # the trainer before #25 (dense Adam over all Gaussians), same masks and views
+                t = time.perf_counter()
+                fr, _ = train_instance_features(st, W, tt, lv, FeatureConfig(iterations=iterations, seed=seed,
+                                                                            sparse_step=False), progress=False)
+                t_ref = time.perf_counter() - t
+                gr = group_gaussians(fr, W, tg, lv, False, ClusterConfig(), progress=False)
+                ref = {"assignment_rendered": quality(gr.levels, gt, seen), "training_s": round(t_ref, 1),
+                       "max_abs_feature_difference": round(float((fr - f).abs().max()), 6)}
             res[name] = {
+                "reference_dense_adam": ref,
                 "noise": noise.__dict__,
                 "assignment_rendered": quality(g.levels, gt, seen),
                 "assignment_feature_laga": quality(gf.levels, gt, seen),
@@ -99,6 +109,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--presets", default="small")
     ap.add_argument("--iterations", type=int, default=400)
+    ap.add_argument("--seeds", default="0", help="scene seeds, comma-separated")
+    ap.add_argument("--reference", action="store_true",
+                    help="also train with the reference optimiser (dense Adam over all Gaussians) and compare")
+    ap.add_argument("--noise", default="all", choices=["all", "default"])
     args = ap.parse_args()
     torch.set_num_threads(2)
     base = MaskNoise()
@@ -107,7 +121,10 @@ def main() -> None:
               ("4x", MaskNoise(over_segment=0.4, under_segment=0.4, drop=0.2, boundary=3))]
     out = {"benchmark": "grouping", "machine": machine(), "iterations": args.iterations, "presets": {}}
     for i, p in enumerate(args.presets.split(",")):
-        out["presets"][p] = run(p, args.iterations, levels if i == 0 else levels[:1])
+        for seed in map(int, args.seeds.split(",")):
+            lv = levels if i == 0 and args.noise == "all" else levels[:1]
+            out["presets"][p if seed == 0 and "," not in args.seeds else f"{p}_{seed}"] = run(
+                p, args.iterations, lv, seed=seed, reference=args.reference)
     out["target"] = "best-match IoU >= 0.8 at the object level (m); small preset groups in < 120 s"
     emit(out)
 

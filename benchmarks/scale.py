@@ -104,7 +104,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--views", type=int, default=200)
     ap.add_argument("--sample-views", type=int, default=3)
-    ap.add_argument("--train-iterations", type=int, default=10, help="instance-feature iterations timed")
+    ap.add_argument("--train-iterations", type=int, default=16,
+                    help="instance-feature iterations timed (and half as many, for the one-off part)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     numba.set_num_threads(args.threads)
@@ -133,8 +134,27 @@ def main() -> None:
         weights = stage(f"grouping: view weights ({be})", f"{S} views", V / S,
                         lambda: view_weights(st, small, progress=False), rep)
     targets, lv_names = prepare_targets(ms, small, fcfg)
-    feats = stage("grouping: instance features", f"{args.train_iterations} iterations", ITERATIONS / args.train_iterations,
-                  lambda: train_instance_features(st, weights, targets, lv_names, fcfg, progress=False)[0], rep)
+    # Training: timed at two lengths, so the one-off work (initialisation, the optimiser's
+    # final catch-up) is not multiplied with the iterations; the reference (torch's dense
+    # Adam over all Gaussians, the trainer before #25) in the same run.
+    def train(name, sparse):
+        times = {}
+        for it in (args.train_iterations // 2, args.train_iterations):
+            with Peak() as p:
+                out = train_instance_features(st, weights, targets, lv_names,
+                                              FeatureConfig(iterations=it, sparse_step=sparse), progress=False)[0]
+            times[it] = (p.seconds, p.peak)
+        (i1, (t1, _)), (i2, (t2, _)) = sorted(times.items())
+        per_it = (t2 - t1) / (i2 - i1)
+        once = max(t1 - i1 * per_it, 0.0)
+        rep[name] = {"measured": f"{i1} and {i2} iterations (one-off + per iteration)", "measured_s": round(t2, 3),
+                     "scale": round((once + ITERATIONS * per_it) / t2, 2),
+                     "projected_s": round(once + ITERATIONS * per_it, 1), "per_iteration_s": round(per_it, 4),
+                     "one_off_s": round(once, 2), "peak_rss_mb": round(max(p for _, p in times.values()), 1)}
+        return out
+
+    feats = train("grouping: instance features", True)
+    train("grouping: instance features (reference: dense Adam, all Gaussians)", False)
     stage("grouping: mask prototypes + assignment", f"{S} views", V / S,
           lambda: [w.render(feats) for w in weights for _ in range(6)], rep)  # 3 levels x (prototypes, assignment)
     protos = np.random.default_rng(0).normal(size=(V * 60, 24)).astype(np.float64)
@@ -188,8 +208,8 @@ def main() -> None:
               lambda: [render_view(st, c, features=sel, backend=be) for c in sample[:2]], rep)
 
     def total(be):
-        return sum(v["projected_s"] for k, v in rep.items() if not ((be == "numba" and "torch" in k)
-                                                                   or (be == "torch" and "numba" in k)))
+        return sum(v["projected_s"] for k, v in rep.items() if "(reference" not in k
+                   and not ((be == "numba" and "torch" in k) or (be == "torch" and "numba" in k)))
 
     emit({
         "benchmark": "scale",
@@ -201,6 +221,9 @@ def main() -> None:
         "speedup_vasd_views_numba_over_torch": round(
             sum(rep[f"VASD views (torch, level {lv})"]["projected_s"] for lv in "sml")
             / sum(rep[f"VASD views (numba, level {lv})"]["projected_s"] for lv in "sml"), 2),
+        "speedup_instance_features_over_reference": round(
+            rep["grouping: instance features (reference: dense Adam, all Gaussians)"]["projected_s"]
+            / rep["grouping: instance features"]["projected_s"], 2),
         "benchmark_seconds": round(time.perf_counter() - t_all, 1),
         "targets": {"projected_run_minus_detection_s_cpu": 3600},
     })

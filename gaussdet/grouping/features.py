@@ -15,9 +15,11 @@ feature-norm regulariser (1 - mean ||F||)^2 (per level, divided by sqrt(#segment
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -41,6 +43,9 @@ class FeatureConfig:
     single_level: bool = False
     min_weight: float = 1e-3  # blending weights below this are dropped from W_v
     seed: int = 0
+    # Each step touches only the Gaussians its view sees (dense Adam's result, exactly up to
+    # rounding); False: torch's dense Adam over all N, the reference (benchmarks/scale.py).
+    sparse_step: bool = True
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -50,13 +55,66 @@ class FeatureConfig:
 
 
 def segment_normalize(f: torch.Tensor, single_level: bool) -> torch.Tensor:
-    if single_level:
-        return torch.nn.functional.normalize(f, dim=-1)
-    parts, s = [], 0
-    for d in SEGMENTS:
-        parts.append(torch.nn.functional.normalize(f[:, s : s + d], dim=-1))
-        s += d
-    return torch.cat(parts, dim=1)
+    """[N, 32] -> each segment (16 | 8 | 8, or one of 32) L2-normalised, as
+    ``torch.nn.functional.normalize`` (x / max(||x||, 1e-12)) per segment; differentiable.
+    Float32 CPU tensors take one compiled pass each way (at 1M Gaussians the torch ops
+    were a fifth of a training step)."""
+    bounds = (0, 32) if single_level else (0, 16, 24, 32)
+    if f.dtype == torch.float32 and f.device.type == "cpu" and f.dim() == 2 and f.shape[1] == 32:
+        return _SegmentNormalize.apply(f, bounds)
+    parts = [torch.nn.functional.normalize(f[:, a:b], dim=-1) for a, b in zip(bounds[:-1], bounds[1:])]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+class _SegmentNormalize(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, f, bounds):
+        x = f.detach().contiguous().numpy()
+        y = np.empty_like(x)
+        norms = np.empty((x.shape[0], len(bounds) - 1), np.float32)
+        _segnorm_fwd(x, np.asarray(bounds, np.int64), y, norms)
+        yt = torch.from_numpy(y)
+        ctx.save_for_backward(yt, torch.from_numpy(norms))
+        ctx.bounds = bounds
+        return yt
+
+    @staticmethod
+    def backward(ctx, g):
+        y, norms = ctx.saved_tensors
+        gx = np.empty_like(y.numpy())
+        _segnorm_bwd(g.contiguous().numpy(), y.numpy(), norms.numpy(), np.asarray(ctx.bounds, np.int64), gx)
+        return torch.from_numpy(gx), None
+
+
+@nb.njit(nogil=True, cache=True, error_model="numpy")
+def _segnorm_fwd(x, bounds, y, norms):
+    eps = np.float32(1e-12)
+    for i in range(x.shape[0]):
+        for s in range(bounds.shape[0] - 1):
+            acc = np.float32(0.0)
+            for d in range(bounds[s], bounds[s + 1]):
+                acc += x[i, d] * x[i, d]
+            nrm = np.float32(np.sqrt(acc))
+            norms[i, s] = nrm
+            inv = np.float32(1.0) / max(nrm, eps)
+            for d in range(bounds[s], bounds[s + 1]):
+                y[i, d] = x[i, d] * inv
+
+
+@nb.njit(nogil=True, cache=True, error_model="numpy")
+def _segnorm_bwd(g, y, norms, bounds, gx):
+    """d(x / max(||x||, eps)): (g - y <g, y>) / ||x|| above eps, g / eps below (the clamp)."""
+    eps = np.float32(1e-12)
+    for i in range(g.shape[0]):
+        for s in range(bounds.shape[0] - 1):
+            nrm = norms[i, s]
+            inv = np.float32(1.0) / max(nrm, eps)
+            dot = np.float32(0.0)
+            if nrm > eps:
+                for d in range(bounds[s], bounds[s + 1]):
+                    dot += g[i, d] * y[i, d]
+            for d in range(bounds[s], bounds[s + 1]):
+                gx[i, d] = (g[i, d] - y[i, d] * dot) * inv
 
 
 def level_feature(f: torch.Tensor, level: str, single_level: bool) -> torch.Tensor:
@@ -67,22 +125,40 @@ def level_feature(f: torch.Tensor, level: str, single_level: bool) -> torch.Tens
 
 
 class ViewWeights:
-    """A view's sparse blending weights W [h*w, N] (CSR) and its transpose, so the
-    backward pass of ``W @ f`` is one more sparse matmul instead of a transpose."""
+    """A view's sparse blending weights W [h*w, N], kept on the Gaussians it sees.
+
+    A view sees a fifth to a quarter of a LeRF-size scene, so W is stored with its
+    columns compacted to those Gaussians (``cols`` [M], sorted): W_c [h*w, M] (CSR) and
+    its transpose (the backward pass of ``W_c @ f`` is one more sparse matmul). Every
+    product is the full W's, entry for entry in the same order."""
 
     def __init__(self, W: torch.Tensor):
         W = W.coalesce()
         self.shape = W.shape
-        self.W = W.to_sparse_csr()
-        self.Wt = W.t().coalesce().to_sparse_csr()
+        rows, cols = W.indices()
+        self.cols, local = torch.unique(cols, sorted=True, return_inverse=True)
+        Wc = torch.sparse_coo_tensor(torch.stack([rows, local]), W.values(), (W.shape[0], len(self.cols)),
+                                     is_coalesced=True, check_invariants=False)
+        self.W = Wc.to_sparse_csr()
+        self.Wt = Wc.t().coalesce().to_sparse_csr()
         self.nnz = W.values().numel()
 
     def render(self, f: torch.Tensor) -> torch.Tensor:
         """[N, D] -> [h*w, D], differentiable in f."""
-        return _SparseRender.apply(f, self)
+        return self.render_seen(f[self.cols])
+
+    def render_seen(self, fs: torch.Tensor) -> torch.Tensor:
+        """[M, D] features of the seen Gaussians (``f[cols]``) -> [h*w, D], differentiable."""
+        return _SparseRender.apply(fs, self)
+
+    def backproject(self, F: torch.Tensor) -> torch.Tensor:
+        """W^T F: [h*w, D] -> [N, D] (zero for Gaussians the view does not see)."""
+        out = torch.zeros(self.shape[1], F.shape[1], dtype=F.dtype)
+        out[self.cols] = torch.sparse.mm(self.Wt, F.contiguous())
+        return out
 
     def coverage(self) -> torch.Tensor:
-        return torch.sparse.mm(self.W, torch.ones(self.shape[1], 1))[:, 0]
+        return torch.sparse.mm(self.W, torch.ones(len(self.cols), 1))[:, 0]
 
 
 class _SparseRender(torch.autograd.Function):
@@ -94,6 +170,84 @@ class _SparseRender(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         return torch.sparse.mm(ctx.vw.Wt, g.contiguous()), None
+
+
+class _LazyAdam:
+    """Adam (torch's formula, betas 0.9/0.999) on the rows of [N, D] that a step's view
+    sees, with the same result as dense Adam over all N rows.
+
+    A row without a gradient at a step still moves in dense Adam: m and v decay by beta1
+    and beta2 and the parameter takes lr * m_hat / (sqrt(v_hat) + eps). Those skipped
+    steps are applied in closed form when the row is next seen (and at the end): after u
+    zero steps from step s, the update is lr * m / sqrt(v) * (beta1 / sqrt(beta2))^u *
+    sqrt(1 - beta2^(s+u)) / (1 - beta1^(s+u)), summed over u from a table (eps = 1e-15
+    is below float32 resolution there; the terms fall below 1e-9 of the first after
+    ``HORIZON`` steps). A dense step at 1M Gaussians was about half of an iteration."""
+
+    HORIZON = 256
+
+    def __init__(self, n: int, d: int, lr: float, steps: int, eps: float = 1e-15, betas=(0.9, 0.999)):
+        self.lr, self.eps, (self.b1, self.b2) = lr, eps, betas
+        self.m = torch.zeros(n, d)
+        self.v = torch.zeros(n, d)
+        self.last = torch.zeros(n, dtype=torch.long)  # the step each row is up to date with
+        t = np.arange(steps + self.HORIZON + 2, dtype=np.float64)
+        c = np.zeros_like(t)
+        c[1:] = np.sqrt(1 - self.b2 ** t[1:]) / (1 - self.b1 ** t[1:])
+        r = self.b1 / np.sqrt(self.b2)
+        u = np.arange(1, self.HORIZON + 1)
+        # table[s, k] = sum_{j=1..k} r^j c[s + j], k <= HORIZON
+        terms = r ** u[None, :] * c[np.arange(steps + 1)[:, None] + u[None, :]]
+        self.table = torch.as_tensor(np.concatenate([np.zeros((steps + 1, 1)), np.cumsum(terms, 1)], 1))
+        kk = np.arange(steps + 1, dtype=np.float64)
+        self.pow1 = torch.as_tensor(self.b1 ** kk)  # decay of m over k zero steps
+        self.pow2 = torch.as_tensor(self.b2 ** kk)
+
+    def _update(self, f: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor | None, t: int) -> None:
+        """Rows up to step t: the zero-gradient steps since each row's last, then (with
+        ``grad``) step t itself, in one compiled pass over the rows."""
+        g = np.zeros((0, f.shape[1]), np.float32) if grad is None else grad.detach().numpy()
+        bc1, bc2 = 1 - self.b1 ** t, 1 - self.b2 ** t
+        _adam_rows(f.numpy(), self.m.numpy(), self.v.numpy(), self.last.numpy(), rows.numpy(), g, t,
+                   grad is not None, self.lr, self.b1, self.b2, self.eps, bc1, np.sqrt(bc2), self.table.numpy(),
+                   self.pow1.numpy(), self.pow2.numpy(), self.HORIZON)
+
+    def step(self, f: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor, t: int) -> None:
+        """Step t (1-based) with ``grad`` [M, D] for ``rows`` [M] (distinct) of ``f``, in place."""
+        self._update(f, rows, grad, t)
+
+    def finish(self, f: torch.Tensor, t: int) -> None:
+        """Bring every row up to step t (the last one)."""
+        self._update(f, torch.arange(f.shape[0]), None, t)
+
+
+
+@nb.njit(nogil=True, cache=True)
+def _adam_rows(f, m, v, last, rows, grad, t, has_grad, lr, b1, b2, eps, bc1, sbc2, table, pow1, pow2, horizon):
+    """_LazyAdam's update of ``rows`` in place (f, m, v float32 [N, D]; last int64 [N]):
+    the skipped zero-gradient steps in closed form, then step t with grad [M, D]."""
+    upto = t - 1 if has_grad else t
+    D = f.shape[1]
+    for j in range(rows.shape[0]):
+        i = rows[j]
+        k = upto - last[i]
+        if k > 0:
+            coef = lr * table[last[i], min(k, horizon)]
+            p1, p2 = pow1[min(k, pow1.shape[0] - 1)], pow2[min(k, pow2.shape[0] - 1)]
+            for d in range(D):
+                mi, vi = np.float64(m[i, d]), np.float64(v[i, d])
+                if vi > 0.0:
+                    f[i, d] = np.float32(f[i, d] - coef * mi / math.sqrt(vi))
+                m[i, d] = np.float32(mi * p1)
+                v[i, d] = np.float32(vi * p2)
+        if has_grad:
+            for d in range(D):
+                gd = grad[j, d]
+                mi = np.float32(b1 * m[i, d] + (1.0 - b1) * gd)
+                vi = np.float32(b2 * v[i, d] + (1.0 - b2) * gd * gd)
+                m[i, d], v[i, d] = mi, vi
+                f[i, d] = np.float32(f[i, d] - (lr / bc1) * mi / (math.sqrt(vi) / sbc2 + eps))
+        last[i] = t if has_grad else upto
 
 
 def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -> list[ViewWeights]:
@@ -167,27 +321,38 @@ def prepare_targets(maskset, cameras, cfg: FeatureConfig, dedup: bool = True) ->
 
 def _level_loss(F: torch.Tensor, ids: torch.Tensor, d: int, d_coarse: int | None, d_fine: int | None,
                 gen: torch.Generator, hard: float) -> torch.Tensor | None:
+    """LaGa's loss of one view and level (see the module docstring). The positive term
+    needs each pixel's similarity to its own mask's prototype only, so it is gathered
+    ([HW]) rather than taken from the [HW, K] matrix; the negative term needs the matrix."""
     valid = ids >= 0
     if not bool(valid.any()):
         return None
     K = int(ids.max()) + 1
-    onehot = torch.zeros(F.shape[0], K)
-    onehot[valid.nonzero()[:, 0], ids[valid]] = 1.0
+    pix = valid.nonzero()[:, 0]
+    own = ids[valid]
 
-    def cos(dd):
+    def parts(dd):
         Fl = torch.nn.functional.normalize(F[:, :dd], dim=-1)
-        P = torch.nn.functional.normalize(onehot.T @ Fl, dim=-1)
-        return Fl @ P.T  # [HW, K]
+        P = torch.nn.functional.normalize(torch.zeros(K, dd).index_add(0, own, Fl[pix]), dim=-1)
+        return Fl, P
 
-    c = cos(d)
-    cpos = torch.minimum(c, cos(d_coarse)) if d_coarse else c
-    cneg = torch.maximum(c, cos(d_fine)) if d_fine else c
-    size = onehot.sum(0)
-    pos = ((cpos * onehot).sum(0) / size.clamp_min(1)).mean()
-    outside = 1.0 - onehot
+    Fl, P = parts(d)
+    c = Fl @ P.T  # [HW, K]
+    c_own = (Fl[pix] * P[own]).sum(-1)  # [V]: each pixel against its own mask
+    if d_coarse:
+        Fc, Pc = parts(d_coarse)
+        c_own = torch.minimum(c_own, (Fc[pix] * Pc[own]).sum(-1))
+    if d_fine:
+        Ff, Pf = parts(d_fine)
+        cneg = torch.maximum(c, Ff @ Pf.T)
+    else:
+        cneg = c
+    size = torch.bincount(own, minlength=K).to(F.dtype)
+    pos = (torch.zeros(K).index_add(0, own, c_own) / size.clamp_min(1)).mean()
     rate = size / (F.shape[0] - size).clamp_min(1)
-    sample = (torch.rand(c.shape, generator=gen) < rate[None, :]).float()
-    negmask = torch.clamp(sample + (c.detach() > hard).float(), max=1.0) * outside
+    sample = torch.rand(c.shape, generator=gen) < rate[None, :]
+    negmask = (sample | (c.detach() > hard)).to(F.dtype)
+    negmask[pix, own] = 0.0  # only pixels outside the mask are its negatives
     neg = ((torch.relu(cneg) * negmask).sum(0) / negmask.sum(0).clamp_min(1)).mean()
     return -pos + neg
 
@@ -197,8 +362,12 @@ def train_instance_features(st, weights: list[torch.Tensor], targets: list[dict]
     """Train [N, 32] instance features; returns (features, stats with the loss curve)."""
     n = len(st)
     gen = torch.Generator().manual_seed(cfg.seed)
-    f = torch.nn.Parameter(torch.randn(n, 32, generator=gen) * 1e-2)
-    opt = torch.optim.Adam([f], lr=cfg.lr, eps=1e-15)
+    f = torch.randn(n, 32, generator=gen) * 1e-2
+    if cfg.sparse_step:
+        opt = _LazyAdam(n, 32, cfg.lr, cfg.iterations)  # dense Adam's result, touching only the seen rows
+    else:
+        f = torch.nn.Parameter(f)
+        dense = torch.optim.Adam([f], lr=cfg.lr, eps=1e-15)
     alpha = [w.coverage() for w in weights]
     tids = [{lv: torch.as_tensor(t[lv]) for lv in levels} for t in targets]
     order: list[int] = []
@@ -208,7 +377,11 @@ def train_instance_features(st, weights: list[torch.Tensor], targets: list[dict]
         if not order:
             order = torch.randperm(len(weights), generator=gen).tolist()
         v = order.pop()
-        F = weights[v].render(segment_normalize(f, cfg.single_level))  # [HW, 32]
+        if cfg.sparse_step:
+            fs = f[weights[v].cols].requires_grad_()  # the Gaussians this view sees
+            F = weights[v].render_seen(segment_normalize(fs, cfg.single_level))  # [HW, 32]
+        else:
+            F = weights[v].render(segment_normalize(f, cfg.single_level))
         total = torch.zeros(())
         for li, lv in enumerate(levels):
             if cfg.single_level:
@@ -228,11 +401,18 @@ def train_instance_features(st, weights: list[torch.Tensor], targets: list[dict]
                 nseg = 1 if cfg.single_level else sum(1 for s in np.cumsum(SEGMENTS) if s <= d)
                 norms.append(F[cover, :d].norm(dim=-1).mean() / np.sqrt(nseg))
             total = total + (1.0 - torch.stack(norms).mean()) ** 2
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        opt.step()
+        if cfg.sparse_step:
+            total.backward()
+            opt.step(f, weights[v].cols, fs.grad if fs.grad is not None else torch.zeros_like(fs), it + 1)
+        else:
+            dense.zero_grad(set_to_none=True)
+            total.backward()
+            dense.step()
         losses.append(float(total.detach()))
         if it % 25 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-25:]):.3f}")
-    return f.detach(), {"loss_first": float(np.mean(losses[:20])), "loss_last": float(np.mean(losses[-20:])),
+    if cfg.sparse_step:
+        opt.finish(f, cfg.iterations)
+    f = f.detach()
+    return f, {"loss_first": float(np.mean(losses[:20])), "loss_last": float(np.mean(losses[-20:])),
                         "iterations": cfg.iterations}

@@ -1,0 +1,95 @@
+"""The instance-feature optimiser steps only the rows a view sees, with dense Adam's
+result (#25: at 1M Gaussians the dense step was half an iteration)."""
+
+import numpy as np
+import torch
+
+from gaussdet.grouping.features import _LazyAdam
+
+
+def test_lazy_adam_equals_dense_adam_on_sparse_rows():
+    rng = np.random.default_rng(0)
+    n, d, steps, lr = 300, 8, 400, 2.5e-3
+    f0 = torch.as_tensor(rng.normal(0, 0.01, (n, d)), dtype=torch.float32)
+    dense = torch.nn.Parameter(f0.clone())
+    opt = torch.optim.Adam([dense], lr=lr, eps=1e-15)
+    lazy = f0.clone()
+    lz = _LazyAdam(n, d, lr, steps)
+    for t in range(1, steps + 1):
+        # a view sees a fifth of the rows; some rows only rarely, some never
+        rows = torch.as_tensor(np.sort(rng.choice(n - 20, n // 5, replace=False)))
+        g = torch.as_tensor(rng.normal(0, 1e-3, (len(rows), d)), dtype=torch.float32)
+        full = torch.zeros(n, d)
+        full[rows] = g
+        opt.zero_grad()
+        dense.grad = full
+        opt.step()
+        lz.step(lazy, rows, g, t)
+    lz.finish(lazy, steps)
+    diff = (lazy - dense.detach()).abs().max().item()
+    moved = (dense.detach() - f0).abs().max().item()
+    assert moved > 0.1  # it really trained
+    assert diff < 1e-5 * max(1.0, moved), (diff, moved)
+    assert torch.equal(lazy[-20:], f0[-20:])  # never seen: untouched, as in dense Adam
+
+
+def _dense_level_loss(F, ids, d, d_coarse, d_fine, gen, hard):
+    """LaGa's loss written out with one-hot [HW, K] matrices (the formulation before #25)."""
+    valid = ids >= 0
+    K = int(ids.max()) + 1
+    onehot = torch.zeros(F.shape[0], K)
+    onehot[valid.nonzero()[:, 0], ids[valid]] = 1.0
+
+    def cos(dd):
+        Fl = torch.nn.functional.normalize(F[:, :dd], dim=-1)
+        P = torch.nn.functional.normalize(onehot.T @ Fl, dim=-1)
+        return Fl @ P.T
+
+    c = cos(d)
+    cpos = torch.minimum(c, cos(d_coarse)) if d_coarse else c
+    cneg = torch.maximum(c, cos(d_fine)) if d_fine else c
+    size = onehot.sum(0)
+    pos = ((cpos * onehot).sum(0) / size.clamp_min(1)).mean()
+    rate = size / (F.shape[0] - size).clamp_min(1)
+    sample = (torch.rand(c.shape, generator=gen) < rate[None, :]).float()
+    negmask = torch.clamp(sample + (c.detach() > hard).float(), max=1.0) * (1.0 - onehot)
+    neg = ((torch.relu(cneg) * negmask).sum(0) / negmask.sum(0).clamp_min(1)).mean()
+    return -pos + neg
+
+
+def test_gathered_loss_equals_the_one_hot_formulation():
+    from gaussdet.grouping.features import _level_loss
+
+    rng = np.random.default_rng(0)
+    for trial in range(3):
+        F0 = torch.as_tensor(rng.normal(size=(900, 32)), dtype=torch.float32)
+        ids = torch.as_tensor(rng.integers(-1, 17, 900))
+        for d, dc, df in [(32, 24, None), (24, 16, 32), (16, None, 24), (32, None, None)]:
+            got = []
+            for fn in (_dense_level_loss, _level_loss):
+                F = F0.clone().requires_grad_()
+                loss = fn(F, ids, d, dc, df, torch.Generator().manual_seed(trial), 0.5)
+                loss.backward()
+                got.append((loss.item(), F.grad))
+            assert abs(got[0][0] - got[1][0]) < 1e-5
+            assert (got[0][1] - got[1][1]).abs().max() < 1e-6
+
+
+def test_compiled_segment_normalize_matches_torch():
+    from gaussdet.grouping.features import segment_normalize
+
+    rng = np.random.default_rng(1)
+    x0 = torch.as_tensor(rng.normal(size=(500, 32)), dtype=torch.float32)
+    x0[3, :16] = 0.0  # a zero segment: torch's clamp branch
+    g = torch.as_tensor(rng.normal(size=(500, 32)), dtype=torch.float32)
+    for single in (False, True):
+        bounds = (0, 32) if single else (0, 16, 24, 32)
+        a = x0.clone().requires_grad_()
+        ref = torch.cat([torch.nn.functional.normalize(a[:, lo:hi], dim=-1) for lo, hi in zip(bounds[:-1], bounds[1:])], 1)
+        (ref * g).sum().backward()
+        b = x0.clone().requires_grad_()
+        out = segment_normalize(b, single)
+        (out * g).sum().backward()
+        assert torch.allclose(out, ref, atol=1e-6)
+        assert torch.allclose(b.grad, a.grad, rtol=1e-4, atol=1e-5)
+        assert torch.allclose(segment_normalize(x0.double(), single).float(), ref.detach(), atol=1e-6)  # torch path
