@@ -331,19 +331,21 @@ def _level_loss(F: torch.Tensor, ids: torch.Tensor, d: int, d_coarse: int | None
     pix = valid.nonzero()[:, 0]
     own = ids[valid]
 
+    # index_select, not x[idx]: the backward of advanced indexing accumulates repeated
+    # indices in a thread-dependent order on the CPU (not the same bits twice); index_select's
+    # backward (index_add) is deterministic.
     def parts(dd):
         Fl = torch.nn.functional.normalize(F[:, :dd], dim=-1)
-        P = torch.nn.functional.normalize(torch.zeros(K, dd).index_add(0, own, Fl[pix]), dim=-1)
-        return Fl, P
+        Fv = torch.index_select(Fl, 0, pix)
+        P = torch.nn.functional.normalize(torch.zeros(K, dd).index_add(0, own, Fv), dim=-1)
+        return Fl, P, (Fv * torch.index_select(P, 0, own)).sum(-1)  # [V]: each pixel against its own mask
 
-    Fl, P = parts(d)
+    Fl, P, c_own = parts(d)
     c = Fl @ P.T  # [HW, K]
-    c_own = (Fl[pix] * P[own]).sum(-1)  # [V]: each pixel against its own mask
     if d_coarse:
-        Fc, Pc = parts(d_coarse)
-        c_own = torch.minimum(c_own, (Fc[pix] * Pc[own]).sum(-1))
+        c_own = torch.minimum(c_own, parts(d_coarse)[2])
     if d_fine:
-        Ff, Pf = parts(d_fine)
+        Ff, Pf, _ = parts(d_fine)
         cneg = torch.maximum(c, Ff @ Pf.T)
     else:
         cneg = c

@@ -16,6 +16,8 @@ import logging
 import sys
 from typing import Callable
 
+from tqdm import tqdm
+
 logger = logging.getLogger("gaussdet")
 
 Log = Callable[[str], None]
@@ -48,20 +50,20 @@ class _CLIFormatter(logging.Formatter):
         return f"warning: {msg}" if record.levelno >= logging.WARNING else msg
 
 
-class _CLIHandler(logging.StreamHandler):
-    """Writes to whatever ``sys.stdout`` is at the time (tests capture it)."""
+class _CLIHandler(logging.Handler):
+    """Writes to whatever ``sys.stdout`` is at the time (tests capture it), through
+    ``tqdm.write`` so a message printed while a progress bar runs gets a line of its own."""
 
     def __init__(self):
         super().__init__()
         self.setFormatter(_CLIFormatter())
 
-    @property
-    def stream(self):
-        return sys.stdout
-
-    @stream.setter
-    def stream(self, _value):
-        pass
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            tqdm.write(self.format(record), file=sys.stdout)
+            sys.stdout.flush()
+        except Exception:  # noqa: BLE001 - logging must never raise
+            self.handleError(record)
 
 
 def cli_handler(level: int = logging.INFO) -> None:

@@ -93,3 +93,23 @@ def test_compiled_segment_normalize_matches_torch():
         assert torch.allclose(out, ref, atol=1e-6)
         assert torch.allclose(b.grad, a.grad, rtol=1e-4, atol=1e-5)
         assert torch.allclose(segment_normalize(x0.double(), single).float(), ref.detach(), atol=1e-6)  # torch path
+
+
+def test_training_gives_the_same_bits_twice():
+    """Same inputs and seed, same features: no step may depend on thread timing (the
+    backward of x[idx] with repeated indices did, on the CPU)."""
+    from gaussdet.grouping.features import FeatureConfig, ViewWeights, train_instance_features
+
+    rng = np.random.default_rng(3)
+    n, hw, nnz = 2000, 12000, 60000  # above torch's parallel grain: a thread-dependent sum would show
+    weights, targets = [], []
+    for _ in range(3):
+        rows = rng.integers(0, hw, nnz)
+        cols = rng.integers(0, n, nnz)
+        W = torch.sparse_coo_tensor(np.stack([rows, cols]), rng.uniform(0.01, 0.5, nnz), (hw, n),
+                                    check_invariants=False).float()
+        weights.append(ViewWeights(W))
+        targets.append({lv: rng.integers(-1, k, hw) for lv, k in (("s", 30), ("m", 12), ("l", 5))})
+    runs = [train_instance_features(range(n), weights, targets, ["s", "m", "l"], FeatureConfig(iterations=12),
+                                    progress=False)[0] for _ in range(2)]
+    assert torch.equal(runs[0], runs[1])
