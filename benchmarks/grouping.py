@@ -80,7 +80,10 @@ def run(preset: str, iterations: int, noise_levels, seed: int = 0, reference: bo
             g = group_gaussians(f, W, tg, lv, False, ClusterConfig(), progress=False)
             t_cluster = time.perf_counter() - t
             gf = group_gaussians(f, W, tg, lv, False, ClusterConfig(group_assignment="feature"), progress=False)
-            seen = sum(w.backproject(torch.ones(w.shape[0], 1))[:, 0] for w in W).numpy() > 0.05
+            seen = torch.zeros(len(gt), 1)
+            for w in W:
+                w.backproject(torch.ones(w.shape[0], 1), seen)
+            seen = seen[:, 0].numpy() > 0.05
             ref = None
             if reference:  # the trainer before #25 (dense Adam over all Gaussians), same masks and views
                 t = time.perf_counter()

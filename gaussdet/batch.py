@@ -34,8 +34,8 @@ from gaussdet.io.scene import open_scene
 from gaussdet.pipeline import Pipeline
 from gaussdet.store import digest
 from gaussdet.utils.atomic import save_npy, write_json, write_text
-from gaussdet.utils.threads import set_threads
 from gaussdet.utils.log import Messages
+from gaussdet.utils.threads import set_threads
 
 TRUTH_KEYS = ("lerf_labels", "ref_annotations", "scannet_gt", "scannet_classes")
 # Options whose values are paths: read relative to the manifest's folder.

@@ -42,10 +42,10 @@ from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors
 from gaussdet.store import RunStore, array_digest, digest
 from gaussdet.synth.sources import load_gt, simulated_masks
+from gaussdet.utils.log import Messages
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
-from gaussdet.utils.log import Messages
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3

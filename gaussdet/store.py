@@ -45,10 +45,10 @@ from gaussdet.io.detections import Detections, read_coco, write_coco
 from gaussdet.io.gaussians import GaussianModel, write_ply
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json, write_text
+from gaussdet.utils.log import Messages
 from gaussdet.utils.names import query_filename
 from gaussdet.vasd.stats import ViewStats, load_view_stats, save_view_stats
 from gaussdet.vasd.vasd import VASD
-from gaussdet.utils.log import Messages
 
 _CHUNK = 1 << 22
 

@@ -79,7 +79,7 @@ def backprojected_feature(features: torch.Tensor, weights, level: str, single_le
     acc = torch.zeros(features.shape[0], d)
     for W in weights:
         F = torch.nn.functional.normalize(W.render(g)[:, :d], dim=-1)
-        acc += W.backproject(F)
+        W.backproject(F, acc)
     seen = acc.norm(dim=-1) > 1e-8
     own = level_feature(features, level, single_level)
     return torch.where(seen[:, None], torch.nn.functional.normalize(acc, dim=-1), own)

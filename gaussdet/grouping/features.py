@@ -151,11 +151,9 @@ class ViewWeights:
         """[M, D] features of the seen Gaussians (``f[cols]``) -> [h*w, D], differentiable."""
         return _SparseRender.apply(fs, self)
 
-    def backproject(self, F: torch.Tensor) -> torch.Tensor:
-        """W^T F: [h*w, D] -> [N, D] (zero for Gaussians the view does not see)."""
-        out = torch.zeros(self.shape[1], F.shape[1], dtype=F.dtype)
-        out[self.cols] = torch.sparse.mm(self.Wt, F.contiguous())
-        return out
+    def backproject(self, F: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """out += W^T F: [h*w, D] into out [N, D], on the rows this view sees; returns out."""
+        return out.index_add_(0, self.cols, torch.sparse.mm(self.Wt, F.contiguous()))
 
     def coverage(self) -> torch.Tensor:
         return torch.sparse.mm(self.W, torch.ones(len(self.cols), 1))[:, 0]
@@ -188,9 +186,9 @@ class _LazyAdam:
 
     def __init__(self, n: int, d: int, lr: float, steps: int, eps: float = 1e-15, betas=(0.9, 0.999)):
         self.lr, self.eps, (self.b1, self.b2) = lr, eps, betas
-        self.m = torch.zeros(n, d)
-        self.v = torch.zeros(n, d)
-        self.last = torch.zeros(n, dtype=torch.long)  # the step each row is up to date with
+        self.m = np.zeros((n, d), np.float32)
+        self.v = np.zeros((n, d), np.float32)
+        self.last = np.zeros(n, np.int64)  # the step each row is up to date with
         t = np.arange(steps + self.HORIZON + 2, dtype=np.float64)
         c = np.zeros_like(t)
         c[1:] = np.sqrt(1 - self.b2 ** t[1:]) / (1 - self.b1 ** t[1:])
@@ -198,19 +196,18 @@ class _LazyAdam:
         u = np.arange(1, self.HORIZON + 1)
         # table[s, k] = sum_{j=1..k} r^j c[s + j], k <= HORIZON
         terms = r ** u[None, :] * c[np.arange(steps + 1)[:, None] + u[None, :]]
-        self.table = torch.as_tensor(np.concatenate([np.zeros((steps + 1, 1)), np.cumsum(terms, 1)], 1))
+        self.table = np.concatenate([np.zeros((steps + 1, 1)), np.cumsum(terms, 1)], 1)
         kk = np.arange(steps + 1, dtype=np.float64)
-        self.pow1 = torch.as_tensor(self.b1 ** kk)  # decay of m over k zero steps
-        self.pow2 = torch.as_tensor(self.b2 ** kk)
+        self.pow1 = self.b1 ** kk  # decay of m over k zero steps
+        self.pow2 = self.b2 ** kk
 
     def _update(self, f: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor | None, t: int) -> None:
         """Rows up to step t: the zero-gradient steps since each row's last, then (with
         ``grad``) step t itself, in one compiled pass over the rows."""
         g = np.zeros((0, f.shape[1]), np.float32) if grad is None else grad.detach().numpy()
         bc1, bc2 = 1 - self.b1 ** t, 1 - self.b2 ** t
-        _adam_rows(f.numpy(), self.m.numpy(), self.v.numpy(), self.last.numpy(), rows.numpy(), g, t,
-                   grad is not None, self.lr, self.b1, self.b2, self.eps, bc1, np.sqrt(bc2), self.table.numpy(),
-                   self.pow1.numpy(), self.pow2.numpy(), self.HORIZON)
+        _adam_rows(f.numpy(), self.m, self.v, self.last, rows.numpy(), g, t, grad is not None, self.lr, self.b1,
+                   self.b2, self.eps, bc1, np.sqrt(bc2), self.table, self.pow1, self.pow2, self.HORIZON)
 
     def step(self, f: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor, t: int) -> None:
         """Step t (1-based) with ``grad`` [M, D] for ``rows`` [M] (distinct) of ``f``, in place."""
@@ -219,7 +216,6 @@ class _LazyAdam:
     def finish(self, f: torch.Tensor, t: int) -> None:
         """Bring every row up to step t (the last one)."""
         self._update(f, torch.arange(f.shape[0]), None, t)
-
 
 
 @nb.njit(nogil=True, cache=True)
