@@ -21,6 +21,7 @@ _PUBLIC = {
     "FeatureConfig": "gaussdet.grouping.features", "Groups": "gaussdet.grouping.groups",
     "Camera": "gaussdet.io.cameras", "Detections": "gaussdet.io.detections", "read_coco": "gaussdet.io.detections",
     "GaussianModel": "gaussdet.io.gaussians", "read_ply": "gaussdet.io.gaussians",
+    "read_gaussians": "gaussdet.io.splats", "write_gaussians": "gaussdet.io.splats",
     "Scene": "gaussdet.io.scene", "SceneConfig": "gaussdet.io.scene", "open_scene": "gaussdet.io.scene",
     "Pipeline": "gaussdet.pipeline", "RunResult": "gaussdet.pipeline", "Selection": "gaussdet.pipeline",
     "QueryConfig": "gaussdet.query.score", "RunStore": "gaussdet.store", "VASDConfig": "gaussdet.vasd.stats",

@@ -28,6 +28,8 @@ if TYPE_CHECKING:
 # synthetic presets' names; tests/test_cli_startup.py checks they stay equal.
 DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "simulated", "yolo-world")
 SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered")
+SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
+SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -49,10 +51,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _scene_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scene", help="scene folder (INRIA layout, COLMAP or transforms.json + --ply) or a .ply file")
+    p.add_argument("scene", help=f"scene folder (INRIA layout, COLMAP or transforms.json + --ply) or a splat file "
+                                 f"({SPLAT_FILES})")
     p.add_argument("--iteration", type=int, help="point_cloud/iteration_N to use (default: highest)")
     p.add_argument("--images", help="image folder (default: SCENE/images)")
-    p.add_argument("--ply", help="Gaussians PLY when SCENE is a COLMAP or nerfstudio dataset folder")
+    p.add_argument("--ply", help=f"the Gaussians when SCENE is a COLMAP or nerfstudio dataset folder (any splat file: "
+                                 f"{SPLAT_FILES})")
+    p.add_argument("--cameras", help="cameras to use (cameras.json, transforms.json or a COLMAP model folder): with a "
+                                     "bare splat file, or instead of the folder's own")
     p.add_argument("--drop-invalid", action="store_true", help="drop Gaussians with NaN/Inf values instead of failing")
     p.add_argument("--dataparser-transforms", help="nerfstudio dataparser_transforms.json (default: found next to the PLY)")
     p.add_argument("--gsplat-normalize", action="store_true", default=None,
@@ -65,7 +71,7 @@ def _scene_config(args) -> SceneConfig:
 
     return SceneConfig(args.scene, iteration=args.iteration, images=args.images, ply=args.ply,
                        dataparser_transforms=args.dataparser_transforms, gsplat_normalize=args.gsplat_normalize,
-                       downscale=args.downscale, drop_invalid=args.drop_invalid)
+                       downscale=args.downscale, drop_invalid=args.drop_invalid, cameras=args.cameras)
 
 
 def _clean(v):
@@ -109,7 +115,7 @@ def cmd_info(args) -> int:
             v = ", ".join(f"{a} {b}" for a, b in v.items())
         print(f"{k:>18}: {v}")
     if not scene.cameras:
-        verdict = "Gaussians only: give a folder with cameras to run GaussDet"
+        verdict = "Gaussians only: give cameras (--cameras FILE, or a scene folder) to run GaussDet"
     elif warnings:
         verdict = "check the warnings above before running GaussDet"
     else:
@@ -364,7 +370,7 @@ def run_config(args) -> RunConfig:
         detector=_detector_config(args, detections=args.detections, referring_detections=args.referring_detections),
         vasd=VASDConfig(sbr=not args.no_sbr, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
-        label_assignment=args.assign, seed=args.seed, device=args.device)
+        label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format)
     if args.paper:
         cfg = cfg.paper()
     v, q = cfg.vasd, cfg.query  # explicit choices win over the preset
@@ -466,6 +472,15 @@ def cmd_batch(args) -> int:
 def cmd_query(args) -> int:
     from gaussdet.pipeline import Pipeline
 
+    if args.remove and (not args.out_file or len(args.text) != 1):
+        raise GaussDetError("--remove takes one query and --out FILE (the scene without that selection)")
+    if args.out_file and not args.remove:
+        raise GaussDetError("--out FILE is the output of --remove")
+    if args.remove:
+        from gaussdet.io.splats import format_for_path
+
+        format_for_path(args.out_file)  # refuse a name without a format before any work
+
     pipe = Pipeline.open(args.out, query_overrides={"select_threshold": args.threshold} if args.threshold is not None
                          else None, device=args.device)
     results = {}
@@ -477,8 +492,15 @@ def cmd_query(args) -> int:
         pipe.store.save_scores(text, r.scores)
         print(f"{text}: {int(r.selected.sum())} Gaussians selected ({dt * 1000:.0f} ms)")
     if args.segments:
+        fmt = args.segment_format or pipe.config.segment_format
         for q, r in results.items():
-            pipe.store.save_segment(q, pipe.scene.gaussians.subset(r.selected))
+            pipe.store.save_segment(q, pipe.scene.gaussians.subset(r.selected), fmt)
+    if args.remove:
+        from gaussdet.io.splats import write_gaussians
+
+        r = results[args.text[0]]
+        path = write_gaussians(args.out_file, pipe.scene.gaussians.subset(~r.selected))
+        print(f"wrote {len(pipe.scene.gaussians) - int(r.selected.sum())} Gaussians (without '{args.text[0]}') -> {path}")
     if args.views:
         views = [c.name for c in pipe.scene.cameras] if args.views == "all" else args.views.split(",")
         pipe.render_masks(results, views)
@@ -535,6 +557,8 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queries", help='queries "a;b" (default: every label)')
     p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
     p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
+    p.add_argument("--segment-format", default="ply", choices=SEGMENT_FORMATS,
+                   help="format of OUT/segments/ (compressed-ply, spz and sog open in web viewers as they are)")
     p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
     p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
     p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
@@ -671,7 +695,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="a folder processed by 'gaussdet run'")
     p.add_argument("text", nargs="+", help="queries")
     p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default: 0.5)")
-    p.add_argument("--segments", action="store_true", help="write segments/<query>.ply")
+    p.add_argument("--segments", action="store_true", help="write segments/<query>.<format>")
+    p.add_argument("--segment-format", choices=SEGMENT_FORMATS, help="for --segments (default: the run's)")
+    p.add_argument("--remove", action="store_true",
+                   help="write the scene WITHOUT the selection to --out-file (one query): the 'delete the vase' edit")
+    p.add_argument("--out-file", "--out", dest="out_file", metavar="FILE",
+                   help="with --remove: the file to write, its format from the name (.ply, .compressed.ply, .spz, "
+                        ".sog)")
     p.add_argument("--device", help="auto, cpu or cuda[:N] (default: the run's)")
     p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
     p.set_defaults(func=cmd_query)

@@ -35,6 +35,7 @@ from gaussdet.detect.registry import check_detector_name
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.grouping.build import GroupingConfig
 from gaussdet.io.scene import SceneConfig
+from gaussdet.io.splats import WRITE_FORMATS
 from gaussdet.query.score import QueryConfig
 from gaussdet.utils.atomic import write_json
 from gaussdet.vasd.stats import VASDConfig
@@ -133,6 +134,7 @@ class RunConfig:
     seed: int = 0
     device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
     preset: str = "default"  # "paper": built by paper() (recorded in run.json; the sub-configs say what ran)
+    segment_format: str = "ply"  # OUT/segments/: ply | compressed-ply | spz | sog (an output choice: no stage depends on it)
 
     def __post_init__(self):
         if not isinstance(self.device, str) or not (self.device in ("auto", "cpu") or self.device.startswith("cuda")):
@@ -158,6 +160,8 @@ class RunConfig:
                               f"use 'gaussdet query' for new prompts")
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be {' or '.join(PRESETS)}, got '{self.preset}'")
+        if self.segment_format not in WRITE_FORMATS:
+            raise ConfigError(f"segment_format must be one of {', '.join(WRITE_FORMATS)}, got '{self.segment_format}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:
             raise ConfigError(f"label_assignment must be 'vasd' or 'bbox', got '{self.label_assignment}'")
 

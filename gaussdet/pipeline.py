@@ -31,7 +31,8 @@ from gaussdet.grouping.groups import Groups
 from gaussdet.grouping.importers import load_given_groups
 from gaussdet.io.cameras import Camera
 from gaussdet.io.detections import Detections, read_coco
-from gaussdet.io.gaussians import GaussianModel, write_ply
+from gaussdet.io.gaussians import GaussianModel
+from gaussdet.io.splats import write_gaussians
 from gaussdet.io.scene import Scene, open_scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
@@ -82,10 +83,20 @@ class Selection:
         """The selected Gaussians as a model of their own."""
         return self.pipeline.scene.gaussians.subset(self.gaussians)
 
+    @property
+    def rest(self) -> GaussianModel:
+        """The scene without the selection (the "delete the vase" edit)."""
+        return self.pipeline.scene.gaussians.subset(~self.gaussians)
+
+    def save(self, path, remove: bool = False, format: str | None = None) -> Path:
+        """Write the selected Gaussians (``remove=True``: every other Gaussian) in the
+        format the name asks for (``.ply``, ``.compressed.ply``, ``.spz``, ``.sog``) or
+        ``format``; atomically."""
+        return write_gaussians(path, self.rest if remove else self.model, format)
+
     def save_ply(self, path) -> Path:
         """Write the selected Gaussians as an INRIA PLY (opens in any 3DGS viewer)."""
-        write_ply(path, self.model)
-        return Path(path)
+        return self.save(path, format="ply")
 
     def render(self, camera: Camera | str, threshold: float = MASK_THRESHOLD) -> np.ndarray:
         """[H, W] bool mask of the selection in ``camera`` (a Camera or a camera name),
@@ -556,7 +567,7 @@ class Pipeline:
             if scores:
                 self.store.save_scores(q, r.scores)
             if segments:
-                self.store.save_segment(q, self.scene.gaussians.subset(r.selected))
+                self.store.save_segment(q, self.scene.gaussians.subset(r.selected), self.config.segment_format)
         self.render_masks(results, views)
         self._time("outputs", t)
 

@@ -16,7 +16,8 @@ Layout (a contract)::
     OUT/vasd/labels_<level>.npz       VASD of the label space
     OUT/query/knn.npz                 16-NN graph for the bilateral filter
     OUT/scores/<query>.npy            per-Gaussian score
-    OUT/segments/<query>.ply          the selected Gaussians (opens in any 3DGS viewer)
+    OUT/segments/<query>.ply          the selected Gaussians (opens in any 3DGS viewer; or
+                                      .compressed.ply / .spz / .sog: RunConfig.segment_format)
     OUT/masks/<view>/<query>.png      binary masks of the selection
     OUT/overlays/<query>/<view>.png   mask over the image for the first views
 
@@ -42,7 +43,8 @@ from gaussdet.config import RunConfig
 from gaussdet.errors import READ_ERRORS, GaussDetError
 from gaussdet.grouping.groups import Groups, load_groups, save_groups
 from gaussdet.io.detections import Detections, read_coco, write_coco
-from gaussdet.io.gaussians import GaussianModel, write_ply
+from gaussdet.io.gaussians import GaussianModel
+from gaussdet.io.splats import FORMATS, write_gaussians
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json, write_text
 from gaussdet.utils.log import Messages
@@ -338,9 +340,15 @@ class RunStore:
         save_npy(p, scores)
         return p
 
-    def save_segment(self, text: str, gaussians: GaussianModel) -> Path:
-        p = self.out / "segments" / f"{self.filename(text)}.ply"
-        write_ply(p, gaussians)
+    def save_segment(self, text: str, gaussians: GaussianModel, format: str = "ply") -> Path | None:
+        """OUT/segments/<query><suffix> in ``format``. An empty selection is an empty PLY;
+        the compressed formats cannot hold 0 splats, so then nothing is written (a stale
+        file of that name removed) and None returned."""
+        p = self.out / "segments" / f"{self.filename(text)}{FORMATS[format].suffix}"
+        if len(gaussians) == 0 and format != "ply":
+            p.unlink(missing_ok=True)
+            return None
+        write_gaussians(p, gaussians, format)
         return p
 
     def mask_path(self, view: str, text: str, root: Path | None = None) -> Path:

@@ -31,6 +31,8 @@ def test_readme_python_example_runs(scene_dir, tmp_path, monkeypatch):
     sel = ns["sel"]
     assert isinstance(sel, gaussdet.Selection) and sel.gaussians.dtype == bool and sel.gaussians.any()
     assert (tmp_path / "vase.ply").is_file()
+    rest = gaussdet.read_gaussians(tmp_path / "without_vase.spz")
+    assert len(rest) == len(ns["scene"].gaussians) - int(sel.gaussians.sum())
     mask = ns["mask"]
     assert mask.dtype == bool and mask.shape == (ns["scene"].cameras[0].height, ns["scene"].cameras[0].width)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from gaussdet.io.scene import Scene
+from gaussdet.io.splats import FORMATS
 
 
 def scene_info(scene: Scene) -> dict:
@@ -22,6 +23,9 @@ def scene_info(scene: Scene) -> dict:
     return {
         "path": str(scene.root) if scene.root else None,
         "ply": str(scene.ply_path) if scene.ply_path else None,
+        "format": scene.meta.get("gaussians_format"),
+        "format_keeps": FORMATS[scene.meta["gaussians_format"]].keeps
+        if scene.meta.get("gaussians_format") in FORMATS else None,
         "num_gaussians": len(g),
         "sh_degree": g.sh_degree,
         "has_normals": g.normals is not None,

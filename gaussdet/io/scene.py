@@ -6,7 +6,9 @@ Layouts understood:
   ``point_cloud/iteration_*/point_cloud.ply`` (highest iteration unless ``iteration``),
   images in ``SCENE/images`` or ``images=``.
 * A COLMAP dataset folder (``sparse/0``) or a ``transforms.json`` plus ``ply=``.
-* A bare ``.ply`` file (Gaussians only, no cameras).
+* A bare splat file in any format :mod:`gaussdet.io.splats` reads (``.ply``,
+  ``.compressed.ply``, ``.sog``, ``meta.json``, ``.spz``, ``.splat``, ``.ksplat``):
+  Gaussians only, no cameras.
 """
 
 from __future__ import annotations
@@ -23,23 +25,27 @@ from PIL import Image, UnidentifiedImageError
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.io import trainers
 from gaussdet.io.cameras import Camera, check_cameras, load_cameras
-from gaussdet.io.gaussians import GaussianModel, read_ply
+from gaussdet.io.gaussians import GaussianModel
+from gaussdet.io.splats import detect_format, is_splat_path, read_gaussians
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
-PLY_NAMES = ("point_cloud.ply", "scene_point_cloud.ply")
+PLY_NAMES = ("point_cloud.ply", "scene_point_cloud.ply", "point_cloud.compressed.ply", "point_cloud.spz",
+             "point_cloud.sog", "point_cloud.splat", "point_cloud.ksplat")
 
 
 @dataclass(frozen=True)
 class SceneConfig:
     """Where a scene is and how to open it (the options of :func:`load_scene`).
 
-    path: a scene folder or a bare ``.ply``; iteration: ``point_cloud/iteration_N``
+    path: a scene folder or a bare splat file (any format of :mod:`gaussdet.io.splats`); iteration: ``point_cloud/iteration_N``
     (default: the highest); images: the image folder (default ``PATH/images``); ply: the
     Gaussians when ``path`` is a COLMAP or nerfstudio dataset; dataparser_transforms:
     nerfstudio's (default: found next to the PLY); gsplat_normalize: the PLY is in
     gsplat's normalised world (automatic for ``ckpt_*.pt``); downscale: use
     ``images_<d>`` and scale the intrinsics; drop_invalid: drop Gaussians with NaN/Inf
-    values instead of refusing the file.
+    values instead of refusing the file; cameras: a camera file (INRIA ``cameras.json``,
+    ``transforms.json`` or a COLMAP model folder) to use instead of the folder's own, or
+    with a bare splat file.
     """
 
     path: str
@@ -50,6 +56,7 @@ class SceneConfig:
     gsplat_normalize: bool | None = None
     downscale: int = 1
     drop_invalid: bool = False
+    cameras: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.downscale, int) or self.downscale < 1:
@@ -148,6 +155,7 @@ def load_scene(
     dataparser_transforms: str | os.PathLike | None = None,
     gsplat_normalize: bool | None = None,
     downscale: int = 1,
+    cameras: str | os.PathLike | None = None,
 ) -> Scene:
     """Open a scene folder (or a bare PLY). See the module docstring for layouts.
 
@@ -160,11 +168,21 @@ def load_scene(
     path = Path(path)
     if not path.exists():
         raise GaussDetError("no such file or folder", path)
-    if path.is_file() and path.suffix.lower() == ".ply":
-        g = read_ply(path, drop_invalid=drop_invalid)
-        return Scene(g, [], root=path.parent, ply_path=path)
     if path.is_file():
-        raise GaussDetError("expected a scene folder or a .ply file", path)
+        g = read_gaussians(path, drop_invalid=drop_invalid)
+        meta = {"gaussians_format": detect_format(path), "camera_source": None}
+        cams = []
+        if cameras is not None:
+            cams = sorted(load_cameras(Path(cameras)), key=lambda c: c.name)
+            meta["camera_source"] = str(cameras)
+        if downscale > 1:
+            cams = trainers.scaled_images(cams, downscale)
+        images_dir = None
+        if images is not None:
+            images_dir = Path(images)
+            if not images_dir.is_dir():
+                raise GaussDetError("image folder not found", images_dir)
+        return Scene(g, cams, root=path.parent, ply_path=path, images_dir=images_dir, meta=meta)
 
     if ply is not None:
         ply_path = Path(ply)
@@ -173,7 +191,13 @@ def load_scene(
     elif list((path / "ckpts").glob("ckpt_*_rank*.pt")):
         ply_path = sorted((path / "ckpts").glob("ckpt_*_rank*.pt"), key=lambda p: int(p.name.split("_")[1]))[-1]
     else:
-        raise GaussDetError("no Gaussians: no point_cloud/iteration_*/point_cloud.ply here (give --ply)", path)
+        # a folder holding cameras and one splat file beside them (a phone app's export)
+        found = sorted(p for p in path.iterdir() if p.is_file() and is_splat_path(p) and p.name != "meta.json")
+        if len(found) != 1:
+            what = f"{len(found)} splat files ({', '.join(p.name for p in found[:4])})" if found else "no splat file"
+            raise GaussDetError(f"no Gaussians: no point_cloud/iteration_*/point_cloud.ply and {what} here "
+                                "(give --ply)", path)
+        ply_path = found[0]
     if ply_path.suffix == ".pt":
         gaussians = trainers.read_gsplat_checkpoint(ply_path)
         if gsplat_normalize is None:
@@ -184,20 +208,21 @@ def load_scene(
                 raise GaussDetError(f"{int(bad.sum())} Gaussians have NaN or Inf values (use --drop-invalid)", ply_path)
             gaussians = gaussians.subset(~bad)
     else:
-        gaussians = read_ply(ply_path, drop_invalid=drop_invalid)
+        gaussians = read_gaussians(ply_path, drop_invalid=drop_invalid)
 
-    cam_src = None
-    for cand in ("cameras.json", "transforms.json", "transforms_train.json"):
+    cam_src = Path(cameras) if cameras is not None else None
+    for cand in () if cam_src is not None else ("cameras.json", "transforms.json", "transforms_train.json"):
         if (path / cand).is_file():
             cam_src = path / cand
             break
-    if cam_src is None:
+    if cam_src is None and cameras is None:
         for sub in (path / "sparse" / "0", path / "sparse", path):
             if (sub / "cameras.bin").is_file() or (sub / "cameras.txt").is_file():
                 cam_src = sub
                 break
     cameras = sorted(load_cameras(cam_src), key=lambda c: c.name) if cam_src is not None else []
-    meta = {"camera_source": str(cam_src) if cam_src else None}
+    meta = {"camera_source": str(cam_src) if cam_src else None,
+            "gaussians_format": "gsplat checkpoint" if ply_path.suffix == ".pt" else detect_format(ply_path)}
     if cam_src is not None and cam_src.name.startswith("transforms"):
         dp = Path(dataparser_transforms) if dataparser_transforms else next(
             (p for p in (ply_path.parent / "dataparser_transforms.json", path / "dataparser_transforms.json") if p.is_file()),
@@ -235,6 +260,6 @@ def open_scene(path: str | os.PathLike | SceneConfig, **options) -> Scene:
         raise ConfigError("give either a SceneConfig or keyword options, not both")
     scene = load_scene(cfg.path, iteration=cfg.iteration, images=cfg.images, ply=cfg.ply,
                        drop_invalid=cfg.drop_invalid, dataparser_transforms=cfg.dataparser_transforms,
-                       gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale)
+                       gsplat_normalize=cfg.gsplat_normalize, downscale=cfg.downscale, cameras=cfg.cameras)
     scene.source = cfg
     return scene

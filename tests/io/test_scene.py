@@ -40,11 +40,14 @@ def test_colmap_dataset_with_ply(tmp_path):
     (sp / "cameras.txt").write_text("1 PINHOLE 64 48 60 60 32 24\n")
     (sp / "images.txt").write_text("1 1 0 0 0 0 0 2.5 1 im1.png\n\n")
     (sp / "points3D.txt").write_text("")
-    write_ply(tmp_path / "g.ply", blob_model(40))
-    s = load_scene(tmp_path, ply=tmp_path / "g.ply")
+    write_ply(tmp_path / "exports" / "g.ply", blob_model(40))
+    s = load_scene(tmp_path, ply=tmp_path / "exports" / "g.ply")
     assert len(s.cameras) == 1 and len(s.gaussians) == 40
-    with pytest.raises(GaussDetError, match="give --ply"):
+    with pytest.raises(GaussDetError, match="no splat file here .give --ply"):
         load_scene(tmp_path)
+    # one splat file beside the cameras is the scene's Gaussians (a phone app's export)
+    write_ply(tmp_path / "g.ply", blob_model(40))
+    assert load_scene(tmp_path).ply_path == tmp_path / "g.ply"
 
 
 def run_cli(*args):

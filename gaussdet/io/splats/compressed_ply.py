@@ -1,0 +1,106 @@
+"""PlayCanvas compressed PLY (``*.compressed.ply``), through gsply.
+
+A binary PLY with a ``chunk`` element (per 256 Gaussians: position, log-scale and, in
+newer files, colour ranges), a ``vertex`` element of four packed ``uint`` (position
+11-10-11 bits, rotation 2-10-10-10 smallest three, log-scale 11-10-11, RGBA 8 bits
+each, A the linear opacity) and an optional ``sh`` element of bytes over [-4, 4].
+gsply decodes it exactly as splat-transform does (checked against its decode in the
+tests); the header and the file size are checked here first so a damaged file gets
+one line, not a NumPy error.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import gsply
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+from gaussdet.io.gaussians import GaussianModel
+from gaussdet.io.splats._common import OPACITY_EPS, model, unit_quats
+from gaussdet.utils.atomic import atomic_path
+
+_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+          "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_PACKED = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
+_MAX_LOGIT = math.log((1 - OPACITY_EPS) / OPACITY_EPS)
+
+
+def read(path: str | os.PathLike) -> GaussianModel:
+    """Gaussians from a compressed PLY (SH degree 0-3)."""
+    path = Path(path)
+    n = check(path)
+    try:
+        d = gsply.plyread(path)
+    except Exception as e:  # gsply raises ValueError, struct.error, IndexError... on bad data
+        raise GaussDetError(f"unreadable compressed PLY ({type(e).__name__}: {e})", path) from None
+    if len(d.means) != n:
+        raise GaussDetError(f"compressed PLY decoded {len(d.means)} Gaussians, its header says {n}", path)
+    shn = np.asarray(d.shN, np.float32).reshape(n, -1, 3) if d.shN is not None and np.size(d.shN) else None
+    sh = np.asarray(d.sh0, np.float32)[:, None, :]
+    if shn is not None:
+        sh = np.concatenate([sh, shn], axis=1)
+    # an A byte of 255 (or 0) is an infinite logit; clamp as splat-transform's engine does
+    op = np.clip(np.asarray(d.opacities, np.float64), -_MAX_LOGIT, _MAX_LOGIT)
+    return model(d.means, d.scales, d.quats, op, sh)
+
+
+def check(path: Path) -> int:
+    """Validate the header and the file size; the vertex count."""
+    header, elements = _header(path)
+    names = {e[0]: e for e in elements}
+    if "vertex" not in names or "chunk" not in names:
+        raise GaussDetError("not a compressed PLY (needs 'chunk' and 'vertex' elements)", path)
+    vprops = [p for p, _ in names["vertex"][2]]
+    missing = [p for p in _PACKED if p not in vprops]
+    if missing:
+        raise GaussDetError(f"not a compressed PLY: vertex lacks {', '.join(missing)}", path)
+    n, chunks = names["vertex"][1], names["chunk"][1]
+    if n == 0:
+        raise GaussDetError("compressed PLY has no Gaussians", path)
+    if chunks != math.ceil(n / 256):
+        raise GaussDetError(f"compressed PLY has {chunks} chunks for {n} Gaussians (expected {math.ceil(n / 256)})", path)
+    if "sh" in names and len(names["sh"][2]) not in (9, 24, 45):
+        raise GaussDetError(f"compressed PLY sh element has {len(names['sh'][2])} properties (9, 24 or 45)", path)
+    expected = header + sum(count * sum(_SIZES[t] for _, t in props) for _, count, props in elements)
+    size = path.stat().st_size
+    if size != expected:
+        raise GaussDetError(f"truncated or padded compressed PLY: {size} bytes, its header implies {expected}", path)
+    return n
+
+
+def _header(path: Path) -> tuple[int, list[tuple[str, int, list[tuple[str, str]]]]]:
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply") or end < 0:
+        raise GaussDetError("not a PLY file (no complete header)", path)
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in [ln.strip() for ln in lines]:
+        raise GaussDetError("compressed PLY must be binary little-endian", path)
+    elements: list = []
+    for ln in lines:
+        parts = ln.split()
+        if parts[:1] == ["element"] and len(parts) == 3:
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[:1] == ["property"] and elements:
+            if len(parts) != 3 or parts[1] not in _SIZES:
+                raise GaussDetError(f"compressed PLY has an unexpected property line '{ln.strip()}'", path)
+            elements[-1][2].append((parts[2], parts[1]))
+    return end + len(b"end_header\n"), elements
+
+
+def write(path: str | os.PathLike, g: GaussianModel) -> None:
+    """Write the PlayCanvas compressed PLY (gsply's encoder), atomically."""
+    q, _ = unit_quats(g.quats_raw)
+    shn = g.sh[:, 1:].astype(np.float32) if g.sh.shape[1] > 1 else None
+    data = gsply.compress_to_bytes(np.ascontiguousarray(g.means, np.float32),
+                                   np.ascontiguousarray(g.log_scales, np.float32),
+                                   np.ascontiguousarray(q, np.float32),
+                                   np.ascontiguousarray(g.opacity_logits, np.float32),
+                                   np.ascontiguousarray(g.sh[:, 0], np.float32), shn)
+    with atomic_path(path, suffix=".compressed.ply") as tmp:
+        tmp.write_bytes(data)
