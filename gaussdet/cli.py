@@ -370,7 +370,8 @@ def run_config(args) -> RunConfig:
         detector=_detector_config(args, detections=args.detections, referring_detections=args.referring_detections),
         vasd=VASDConfig(sbr=not args.no_sbr, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
-        label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format)
+        label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format,
+        model_views=args.model_views)
     if args.paper:
         cfg = cfg.paper()
     v, q = cfg.vasd, cfg.query  # explicit choices win over the preset
@@ -385,6 +386,19 @@ def run_config(args) -> RunConfig:
     if args.view_neighbors is not None:
         q = replace(q, view_neighbors=args.view_neighbors)
     return replace(cfg, vasd=v, query=q)
+
+
+def _model_views(v: str) -> int | None:
+    """``--model-views``: a count >= 1, or ``all``."""
+    if v.strip().lower() == "all":
+        return None
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of views or 'all', got '{v}'") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"the number of model views must be >= 1, got {n}")
+    return n
 
 
 def cmd_run(args) -> int:
@@ -557,6 +571,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queries", help='queries "a;b" (default: every label)')
     p.add_argument("--referring", help='referring expressions "sentence 1;sentence 2"')
     p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
+    p.add_argument("--model-views", type=_model_views, default=None, metavar="N|all",
+                   help="views SAM and the detector see, chosen by coverage of the opaque Gaussians (OUT/views.json); "
+                        "masks and overlays are still rendered for any --views (default: all)")
     p.add_argument("--segment-format", default="ply", choices=SEGMENT_FORMATS,
                    help="format of OUT/segments/ (compressed-ply, spz and sog open in web viewers as they are)")
     p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")

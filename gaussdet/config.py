@@ -134,6 +134,7 @@ class RunConfig:
     seed: int = 0
     device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
     preset: str = "default"  # "paper": built by paper() (recorded in run.json; the sub-configs say what ran)
+    model_views: int | None = None  # views SAM and the detector see (None: all; gaussdet.views chooses)
     segment_format: str = "ply"  # OUT/segments/: ply | compressed-ply | spz | sog (an output choice: no stage depends on it)
 
     def __post_init__(self):
@@ -160,6 +161,9 @@ class RunConfig:
                               f"use 'gaussdet query' for new prompts")
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be {' or '.join(PRESETS)}, got '{self.preset}'")
+        if self.model_views is not None and (isinstance(self.model_views, bool) or not isinstance(self.model_views, int)
+                                             or self.model_views < 1):
+            raise ConfigError(f"model_views must be an integer >= 1 or all, got {self.model_views!r}")
         if self.segment_format not in WRITE_FORMATS:
             raise ConfigError(f"segment_format must be one of {', '.join(WRITE_FORMATS)}, got '{self.segment_format}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:

@@ -47,6 +47,7 @@ from gaussdet.utils.log import Messages
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
+from gaussdet.views import ViewSelection, ViewsConfig, choose_views
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
@@ -142,6 +143,7 @@ class Pipeline:
         self._repaired: tuple[dict, dict[str, ViewStats]] | None = None
         self._sentence_vasd: dict[str, dict[str, VASD]] = {}
         self._keys: dict[str, str] = {}
+        self._model_scene: Scene | None = None
         self.check()
         if record:
             if not self.store.has_config():  # once per OUT: warn about misaligned cameras
@@ -213,10 +215,8 @@ class Pipeline:
             if missing:
                 raise GaussDetError(f"prompt '{missing[0]}' is not a category of the detection file",
                                     self._given_path(kind))
-            uncovered = [cam.name for cam in sc.cameras if cam.name not in det.images]
-            if uncovered:
-                raise GaussDetError(f"the detection file has no image for view '{uncovered[0]}' "
-                                    f"({len(uncovered)} of {len(sc.cameras)} views missing)", self._given_path(kind))
+            if c.model_views is None:  # else checked once the model views are chosen
+                self._check_coverage(kind, det, sc.cameras)
         if need_detector:
             if not c.detector.name:
                 flag = "--detections" if need_detector[0] == "labels" else "--referring-detections"
@@ -225,8 +225,78 @@ class Pipeline:
             if c.detector.name in ("simulated", "qwen-openai"):  # cheap to build: build now
                 self.detector().check_prompts([p for k in need_detector
                                                for p in (c.labels if k == "labels" else c.referring)])
-            else:
+            elif c.model_views is None:
                 sc.check_images()
+
+    def _check_coverage(self, kind: str, det: Detections, cameras) -> None:
+        uncovered = [cam.name for cam in cameras if cam.name not in det.images]
+        if uncovered:
+            raise GaussDetError(f"the detection file has no image for view '{uncovered[0]}' "
+                                f"({len(uncovered)} of {len(cameras)} model views missing)", self._given_path(kind))
+
+    # -- the views the models see -----------------------------------------------------------
+    @property
+    def model_scene(self) -> Scene:
+        """The scene as SAM and the detector see it: its cameras limited to the model views
+        the views stage chose (``config.model_views``; all cameras when None). Masks,
+        detections, grouping and VASD read only these views; output masks are rendered at
+        any camera of :attr:`scene`."""
+        if self._model_scene is None:
+            self._model_scene = self._choose_model_views()
+        return self._model_scene
+
+    def view_selection(self) -> ViewSelection | None:
+        """OUT/views.json's selection (None when every camera is a model view)."""
+        n = self.config.model_views
+        if n is None or n >= len(self.scene.cameras):
+            return None
+        vcfg = ViewsConfig(count=n)
+        st = self.store.stage("views", self.store.view_selection_path,
+                              {"gaussians": self._key("gaussians"), "cameras": self._key("all_cameras"),
+                               "views": asdict(vcfg)})
+        sel = self.store.load_view_selection() if st.done() else None
+        if sel is None:
+            t = time.perf_counter()
+            sel = choose_views(self.scene_tensors, self.scene.cameras, vcfg, self.progress)
+            self.store.save_view_selection(sel)
+            self.store.finish(st)
+            self._time("views", t)
+        return sel
+
+    def _choose_model_views(self) -> Scene:
+        n, cams = self.config.model_views, self.scene.cameras
+        if n is not None and n >= len(cams):
+            self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
+        sel = self.view_selection()
+        if sel is None:
+            return self.scene
+        keep = set(sel.model_views)
+        scene = replace(self.scene, cameras=[c for c in cams if c.name in keep])
+        cov = sel.coverage
+        self.msg.info(f"model views: {len(scene.cameras)} of {len(cams)} cameras (OUT/views.json); opaque Gaussians "
+                      f"seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / {cov['chosen_seen_ge3']:.1%} "
+                      f"(all cameras: {cov['candidates_seen_ge1']:.1%} / {cov['candidates_seen_ge3']:.1%})")
+        for kind, prompts in (("labels", self.config.labels), ("referring", self.config.referring)):
+            det = self._given_detections(kind) if prompts else None
+            if det is not None:
+                self._check_coverage(kind, det, scene.cameras)
+        if self.config.detector.name and self.config.detector.name not in ("simulated",):
+            scene.check_images()
+        return scene
+
+    def plan(self) -> str:
+        """One line: how many images each model is run on (a run's cost is its model calls)."""
+        c, ms = self.config, self.model_scene
+        n, total = len(ms.cameras), len(self.scene.cameras)
+        parts = [f"{n} of {total} views to the models"]
+        if not c.grouping.given and self._groups is None and not c.masks.path:
+            parts.append(f"{c.masks.source} masks on {n} images")
+        for kind, prompts in (("labels", c.labels), ("referring", c.referring)):
+            if prompts and self._given_detections(kind) is None and c.detector.name:
+                # Qwen2.5-VL: one call per image and prompt; open-set detectors batch the prompts
+                parts.append(f"detector {c.detector.name} on {n} images for {len(prompts)} "
+                             f"{'label' if kind == 'labels' else 'sentence'} prompt{'s' * (len(prompts) != 1)}")
+        return "plan: " + "; ".join(parts)
 
     def _given_path(self, kind: str) -> str | None:
         d = self.config.detector
@@ -247,13 +317,15 @@ class Pipeline:
         """Content fingerprints of the inputs, computed once per pipeline."""
         if part not in self._keys:
             sc, fp = self.scene, self.store.fingerprints
+            if part in ("cameras", "images"):  # what the model stages read: the model views
+                sc = self.model_scene
             if part == "gaussians":
                 g = sc.gaussians
                 if sc.source is not None and sc.ply_path is not None:
                     v = digest([fp.file(sc.ply_path), sc.source.drop_invalid, len(g)])
                 else:
                     v = array_digest(g.means, g.log_scales, g.quats_raw, g.opacity_logits, g.sh)
-            elif part == "cameras":
+            elif part in ("cameras", "all_cameras"):
                 v = digest([(c.name, c.width, c.height, array_digest(c.viewmat, c.K)) for c in sc.cameras])
             elif part == "images":
                 v = fp.files(sc.image_path(c) for c in sc.cameras)
@@ -278,7 +350,7 @@ class Pipeline:
         if st.done():
             return d
         t = time.perf_counter()
-        write_masks(self.scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
+        write_masks(self.model_scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
         (d / "done").write_text("ok\n")
         self.store.finish(st)
         self._time("masks", t)
@@ -294,7 +366,11 @@ class Pipeline:
             return self._groups
         mdir = self.masks()
         g = c.grouping
-        masks_key = self.store.fingerprints.folder(mdir, "*.npy")
+        fp = self.store.fingerprints
+        if c.model_views is None:
+            masks_key = fp.folder(mdir, "*.npy")
+        else:  # nothing outside the model views is read, not even to be hashed
+            masks_key = fp.files(mdir / f"{cam.name}_s.npy" for cam in self.model_scene.cameras)
         base = {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"), "masks": masks_key}
         st = self.store.stage("grouping", self.store.groups_path(g.method),
                               {**base, "grouping": asdict(replace(g, given=None))})
@@ -302,7 +378,8 @@ class Pipeline:
         if groups is None:
             t = time.perf_counter()
             fkey = digest({**base, "features": asdict(g.features), "side": g.mask_side})
-            groups, _ = build_groups(self.scene, mdir, g, (self.store.features_path, fkey), progress=self.progress)
+            groups, _ = build_groups(self.model_scene, mdir, g, (self.store.features_path, fkey),
+                                     progress=self.progress)
             self.store.save_groups(g.method, groups)
             self.store.finish(st)
             self._time("grouping", t)
@@ -337,16 +414,16 @@ class Pipeline:
             return det
         if announce:
             self.msg.info(f"detecting {what} with {det_obj.name}{' (SIMULATED)' if det_obj.simulated else ''} "
-                     f"on {len(self.scene.cameras)} views")
+                     f"on {len(self.model_scene.cameras)} views")
         if det_obj.simulated:
             self.msg.warning(f"detections ({what}): SIMULATED detector from the synthetic ground truth (not a real model)")
         else:
-            self.scene.check_images()
-        bound = request_bound_line(det_obj, len(self.scene.cameras), prompts)
+            self.model_scene.check_images()
+        bound = request_bound_line(det_obj, len(self.model_scene.cameras), prompts)
         if bound:
             self.msg.info(f"detections ({what}): {bound}")
         t = time.perf_counter()
-        det = detect_scene(self.scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
+        det = detect_scene(self.model_scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
                            batch_size=self.config.detector.batch_size)
         dropped = det.info.get("dropped", {})
         if dropped:
@@ -377,7 +454,7 @@ class Pipeline:
             vs = self.store.load_view_stats(lv, tag) if st.done() else None
             if vs is None:
                 t = time.perf_counter()
-                vs = compute_view_stats(self.scene_tensors, self.scene.cameras, ids, lv, vcfg, self.progress)
+                vs = compute_view_stats(self.scene_tensors, self.model_scene.cameras, ids, lv, vcfg, self.progress)
                 self.store.save_view_stats(lv, tag, vs)
                 self.store.finish(st)
                 self._time("vasd_views", t)
@@ -483,7 +560,7 @@ class Pipeline:
         m = self.config.query.view_neighbors
         if text not in self._sentence_vasd:
             self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
-        near = nearest_views(self.scene.cameras, self.scene.camera(view), m)
+        near = nearest_views(self.model_scene.cameras, self.scene.camera(view), m)  # rows of the model views
         vcfg = self.config.vasd
         local = {}
         for lv, v in self._sentence_vasd[text].items():
@@ -553,6 +630,7 @@ class Pipeline:
 
     def run(self, write_outputs: bool = True) -> RunResult:
         """All stages, then scores, segments and masks under OUT."""
+        self.msg.info(self.plan())
         results = self.answer_queries()
         if write_outputs:
             self.write_outputs(results)
@@ -624,7 +702,8 @@ def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress:
     check_mask_source(scene, cfg)
     if cfg.source == "simulated":
         Messages(log).warning("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
-        return simulated_masks(scene.root, out_dir, seed=seed, progress=progress)
+        return simulated_masks(scene.root, out_dir, seed=seed, progress=progress,
+                               frames=[c.name for c in scene.cameras])
     if cfg.source == "classical":
         return write_classical_masks(scene, out_dir, progress=progress)
     if cfg.source == "sam":

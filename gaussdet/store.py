@@ -5,6 +5,8 @@ Layout (a contract)::
 
     OUT/run.json                      the run's configuration (RunConfig.to_dict)
     OUT/queries.json                  text -> file stem of every query answered here
+    OUT/views.json                    the model views: candidates, chosen views, coverage
+                                      (with RunConfig.model_views; gaussdet.views)
     OUT/instance_masks/<view>_s.npy   2D masks (when made here)
     OUT/grouping/groups.npz           instance groups (grouping_kmeans/ for k-means)
     OUT/grouping/features.npz         trained instance features (a resumable checkpoint)
@@ -48,6 +50,7 @@ from gaussdet.io.splats import FORMATS, write_gaussians
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.utils.atomic import save_npy, save_npz, save_png, write_json, write_text
 from gaussdet.utils.log import Messages
+from gaussdet.views import ViewSelection
 from gaussdet.utils.names import query_filename
 from gaussdet.vasd.stats import ViewStats, load_view_stats, save_view_stats
 from gaussdet.vasd.vasd import VASD
@@ -206,6 +209,21 @@ class RunStore:
         return RunConfig.load(self.config_path)
 
     # -- masks -----------------------------------------------------------------------------
+    # -- the model views -------------------------------------------------------------------
+    @property
+    def view_selection_path(self) -> Path:
+        return self.out / "views.json"
+
+    def save_view_selection(self, sel: ViewSelection) -> None:
+        sel.save(self.view_selection_path)
+
+    def load_view_selection(self) -> ViewSelection | None:
+        try:
+            return ViewSelection.load(self.view_selection_path)
+        except GaussDetError as e:
+            self._damaged(self.view_selection_path, e)
+            return None
+
     @property
     def mask_dir(self) -> Path:
         return self.out / "instance_masks"

@@ -6,7 +6,7 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "gaussdet"
-LOWER = ("io", "render", "masks", "grouping", "detect", "vasd", "query")
+LOWER = ("io", "render", "views", "masks", "grouping", "detect", "vasd", "query")
 UPPER = ("gaussdet.pipeline", "gaussdet.eval", "gaussdet.cli", "gaussdet.store", "gaussdet.config", "gaussdet.demo",
          "gaussdet.viewer", "gaussdet.batch", "gaussdet.distributed")
 # Imported inside functions on purpose: optional extras (and viser behind `gaussdet view`).

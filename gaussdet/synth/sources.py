@@ -198,7 +198,7 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
 
 
 def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise = MaskNoise(),
-                    seed: int = 0, progress: bool = True) -> Path:
+                    seed: int = 0, progress: bool = True, frames: list[str] | None = None) -> Path:
     """Write ``<frame>_s.npy`` SAM-like masks for every view (see module docstring).
 
     Levels: s = object parts (each object split in two across its centroid) and
@@ -223,8 +223,9 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "simulated.json", {"source": "simulated SAM-like masks (gaussdet)", "simulated": True,
                                             "noise": asdict(noise), "seed": seed})
-    for ci, cam in enumerate(tqdm(cams, desc="simulated masks", unit="view", disable=not progress)):
-        path = out_dir / f"{cam.name}_s.npy"
+    todo = [(ci, cam) for ci, cam in enumerate(cams) if frames is None or cam.name in set(frames)]
+    for ci, cam in tqdm(todo, desc="simulated masks", unit="view", disable=not progress):
+        path = out_dir / f"{cam.name}_s.npy"  # ci: the view's index among all, so a subset's masks are the same
         if path.is_file():
             continue
         rng = np.random.default_rng([seed, ci])

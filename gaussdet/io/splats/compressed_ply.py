@@ -62,7 +62,8 @@ def check(path: Path) -> int:
     if n == 0:
         raise GaussDetError("compressed PLY has no Gaussians", path)
     if chunks != math.ceil(n / 256):
-        raise GaussDetError(f"compressed PLY has {chunks} chunks for {n} Gaussians (expected {math.ceil(n / 256)})", path)
+        raise GaussDetError(f"compressed PLY has {chunks} chunks for {n} Gaussians "
+                            f"(expected {math.ceil(n / 256)})", path)
     if "sh" in names and len(names["sh"][2]) not in (9, 24, 45):
         raise GaussDetError(f"compressed PLY sh element has {len(names['sh'][2])} properties (9, 24 or 45)", path)
     expected = header + sum(count * sum(_SIZES[t] for _, t in props) for _, count, props in elements)
