@@ -10,6 +10,8 @@ import numpy as np
 
 from gaussdet.io.cameras import Camera, intrinsics, look_at, write_inria_cameras
 from gaussdet.io.gaussians import GaussianModel, write_ply
+from gaussdet.synth.scene import make_scene
+from gaussdet.synth.write import write_scene
 
 
 def blob_model(n=300, seed=0, sh_degree=0, extra=None) -> GaussianModel:
@@ -70,3 +72,15 @@ def send_body(handler, body: bytes, status: int = 200) -> None:
     handler.send_header("Content-Length", str(len(body)))
     handler.end_headers()
     handler.wfile.write(body)
+
+
+def tiny_synth_scene(root: Path, seed: int) -> tuple[Path, dict, Path]:
+    """A tiny ``gaussdet synth`` scene under ``root/scene``, its ground truth, and
+    ``root/ids.npy``: the ground-truth instances as group ids (background one more group),
+    so a run can skip training."""
+    sc = root / "scene"
+    write_scene(make_scene("tiny", seed=seed), sc, progress=False)
+    gt = json.loads((sc / "gt" / "scene.json").read_text())
+    inst = np.load(sc / "gt" / "gaussians.npz")["instance_ids"]
+    np.save(root / "ids.npy", np.where(inst >= 0, inst, inst.max() + 1))
+    return sc, gt, root / "ids.npy"

@@ -17,20 +17,14 @@ import numpy as np
 import pytest
 
 from gaussdet.cli import main
-from gaussdet.synth.scene import make_scene
-from gaussdet.synth.write import write_scene
-from tests.helpers import send_body, serve
+from tests.helpers import send_body, serve, tiny_synth_scene
 
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     """A tiny synthetic scene and a finished run on it (group ids given: no training)."""
     root = tmp_path_factory.mktemp("hostile")
-    scene = root / "scene"
-    write_scene(make_scene("tiny", seed=5), scene, progress=False)
-    gt = json.loads((scene / "gt" / "scene.json").read_text())
-    inst = np.load(scene / "gt" / "gaussians.npz")["instance_ids"]
-    np.save(root / "ids.npy", np.where(inst >= 0, inst, inst.max() + 1))
+    scene, gt, _ = tiny_synth_scene(root, seed=5)
     out = root / "out"
     labels = ";".join(gt["object_categories"])
     assert main(["run", str(scene), "--out", str(out), "--groups", str(root / "ids.npy"), "--detector", "simulated",

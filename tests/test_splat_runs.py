@@ -12,22 +12,17 @@ from gaussdet.io.gaussians import read_ply
 from gaussdet.io.scene import find_ply
 from gaussdet.io.splats import detect_format, read_gaussians, write_gaussians
 from gaussdet.pipeline import Pipeline
-from gaussdet.synth.scene import make_scene
-from gaussdet.synth.write import write_scene
+from tests.helpers import tiny_synth_scene
 from tests.io.test_splats import splat_transform
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("splatrun")
-    sc = root / "scene"
-    write_scene(make_scene("tiny", seed=5), sc, progress=False)
-    gt = json.loads((sc / "gt" / "scene.json").read_text())
-    inst = np.load(sc / "gt" / "gaussians.npz")["instance_ids"]
-    np.save(root / "ids.npy", np.where(inst >= 0, inst, inst.max() + 1))
+    sc, gt, ids = tiny_synth_scene(root, seed=5)
     g = read_ply(find_ply(sc))
     spz = write_gaussians(root / "scene.spz", g)
-    return {"root": root, "scene": sc, "gt": gt, "labels": ";".join(gt["object_categories"]), "ids": root / "ids.npy",
+    return {"root": root, "scene": sc, "gt": gt, "labels": ";".join(gt["object_categories"]), "ids": ids,
             "spz": spz, "n": len(g)}
 
 

@@ -11,17 +11,14 @@ from gaussdet.cli import main
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.io.scene import open_scene
 from gaussdet.render.view import scene_tensors
-from gaussdet.synth.scene import make_scene
-from gaussdet.synth.write import write_scene
 from gaussdet.views import ViewSelection, ViewsConfig, choose_views
+from tests.helpers import tiny_synth_scene
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("views")
-    sc = root / "scene"
-    write_scene(make_scene("tiny", seed=3), sc, progress=False)
-    gt = json.loads((sc / "gt" / "scene.json").read_text())
+    sc, gt, _ = tiny_synth_scene(root, seed=3)
     return {"root": root, "scene": sc, "gt": gt}
 
 

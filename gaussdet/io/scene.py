@@ -169,8 +169,9 @@ def load_scene(
     if not path.exists():
         raise GaussDetError("no such file or folder", path)
     if path.is_file():
-        g = read_gaussians(path, drop_invalid=drop_invalid)
-        meta = {"gaussians_format": detect_format(path), "camera_source": None}
+        fmt = detect_format(path)
+        g = read_gaussians(path, drop_invalid=drop_invalid, format=fmt)
+        meta = {"gaussians_format": fmt, "camera_source": None}
         cams = []
         if cameras is not None:
             cams = sorted(load_cameras(Path(cameras)), key=lambda c: c.name)
@@ -208,7 +209,8 @@ def load_scene(
                 raise GaussDetError(f"{int(bad.sum())} Gaussians have NaN or Inf values (use --drop-invalid)", ply_path)
             gaussians = gaussians.subset(~bad)
     else:
-        gaussians = read_gaussians(ply_path, drop_invalid=drop_invalid)
+        fmt = detect_format(ply_path)
+        gaussians = read_gaussians(ply_path, drop_invalid=drop_invalid, format=fmt)
 
     cam_src = Path(cameras) if cameras is not None else None
     for cand in () if cam_src is not None else ("cameras.json", "transforms.json", "transforms_train.json"):
@@ -222,7 +224,7 @@ def load_scene(
                 break
     cameras = sorted(load_cameras(cam_src), key=lambda c: c.name) if cam_src is not None else []
     meta = {"camera_source": str(cam_src) if cam_src else None,
-            "gaussians_format": "gsplat checkpoint" if ply_path.suffix == ".pt" else detect_format(ply_path)}
+            "gaussians_format": "gsplat checkpoint" if ply_path.suffix == ".pt" else fmt}
     if cam_src is not None and cam_src.name.startswith("transforms"):
         dp = Path(dataparser_transforms) if dataparser_transforms else next(
             (p for p in (ply_path.parent / "dataparser_transforms.json", path / "dataparser_transforms.json") if p.is_file()),

@@ -103,13 +103,14 @@ def is_splat_path(path: str | os.PathLike) -> bool:
     return name.endswith(SUFFIXES) or name == "meta.json"
 
 
-def read_gaussians(path: str | os.PathLike, drop_invalid: bool = False) -> GaussianModel:
-    """Read Gaussians from any supported splat file (see the module table).
+def read_gaussians(path: str | os.PathLike, drop_invalid: bool = False, format: str | None = None) -> GaussianModel:
+    """Read Gaussians from any supported splat file (see the module table); ``format``:
+    what :func:`detect_format` already said of it (detected here when None).
 
     Rows with NaN/Inf are an error unless ``drop_invalid`` (then they are dropped), as
     for a PLY. Every problem is one :class:`GaussDetError` naming the file."""
     path = Path(path)
-    fmt = detect_format(path)
+    fmt = format or detect_format(path)
     if fmt == "ply":
         return read_ply(path, drop_invalid=drop_invalid)
     reader = {"compressed-ply": compressed_ply.read, "sog": sog.read, "spz": spz.read,
@@ -148,14 +149,5 @@ def write_gaussians(path: str | os.PathLike, model: GaussianModel, format: str |
     return Path(path)
 
 
-def describe(path: str | os.PathLike) -> dict:
-    """Format, version where the format has one, and what the format keeps."""
-    fmt = detect_format(path)
-    out = {"format": fmt, "keeps": FORMATS[fmt].keeps, "decoder": FORMATS[fmt].library}
-    if fmt == "spz":
-        out["version"] = spz.version(path)
-    return out
-
-
-__all__ = ["FORMATS", "SUFFIXES", "WRITE_FORMATS", "SplatFormat", "describe", "detect_format",
+__all__ = ["FORMATS", "SUFFIXES", "WRITE_FORMATS", "SplatFormat", "detect_format",
            "format_for_path", "is_splat_path", "read_gaussians", "write_gaussians"]

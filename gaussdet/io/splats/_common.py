@@ -51,11 +51,6 @@ def unit_quats(q: np.ndarray) -> np.ndarray:
     return q * sign[:, None], big
 
 
-def sh_rest(sh: np.ndarray) -> np.ndarray:
-    """[N, K-1, 3] -> [N, 3*(K-1)] channel-major (``f_rest`` order)."""
-    return sh[:, 1:].transpose(0, 2, 1).reshape(len(sh), -1)
-
-
 def sh_from_rest(dc: np.ndarray, rest: np.ndarray | None) -> np.ndarray:
     """[N, 3] DC and [N, 3*(K-1)] channel-major rest -> [N, K, 3]."""
     n = len(dc)

@@ -21,7 +21,7 @@ import numpy as np
 
 from gaussdet.errors import GaussDetError
 from gaussdet.io.gaussians import SH_C0, GaussianModel
-from gaussdet.io.splats._common import logit, model, read_bytes
+from gaussdet.io.splats._common import logit, model, read_bytes, sh_from_rest
 
 MAIN_HEADER, SECTION_HEADER = 4096, 1024
 # level -> (centre, scale, rotation, colour bytes, bytes per SH value)
@@ -65,9 +65,9 @@ def read(path: str | os.PathLike) -> GaussianModel:
     if len(cat[0]) != n_total:
         raise GaussDetError(f".ksplat header says {n_total} splats, its sections hold {len(cat[0])}", path)
     means, scales, quats, rgba, rest = cat
+    dc = (rgba[:, :3] / 255.0 - 0.5) / SH_C0
     return model(means, np.where(scales > 0, np.log(np.maximum(scales, 1e-30)), -10.0), quats,
-                 logit(rgba[:, 3] / 255.0),
-                 _sh(rgba, rest, k_out))
+                 logit(rgba[:, 3] / 255.0), sh_from_rest(dc, rest if k_out else None))
 
 
 def _section(raw: bytes, at: int, level: int) -> dict:
@@ -122,7 +122,6 @@ def _decode_section(raw: bytes, at: int, h: dict, level: int, sh_range: tuple[fl
         else:
             vals = field(start, k * shb, fdt, k)
         # stored band by band, channel-major within a band -> f_rest channel-major overall
-        per = k // 3
         for i in range(k):
             if i < 9:
                 ch, co = divmod(i, 3)
@@ -135,12 +134,3 @@ def _decode_section(raw: bytes, at: int, h: dict, level: int, sh_range: tuple[fl
             rest[:, ch * (k_out // 3) + co] = vals[:, i]
     return means, scales, quats, rgba, rest
 
-
-def _sh(rgba: np.ndarray, rest: np.ndarray, k_out: int) -> np.ndarray:
-    n = len(rgba)
-    per = k_out // 3
-    sh = np.zeros((n, 1 + per, 3), np.float32)
-    sh[:, 0] = (rgba[:, :3] / 255.0 - 0.5) / SH_C0
-    if per:
-        sh[:, 1:] = rest.reshape(n, 3, per).transpose(0, 2, 1)
-    return sh
