@@ -13,6 +13,13 @@ Qwen2.5-VL calls (one per model view and prompt: labels and referring sentences)
 
     python benchmarks/views.py --part split --keep DIR [--fractions 4]
 
+    python benchmarks/views.py --part generated --keep DIR [--counts same,30]
+
+generated: the same scenes with cameras.json and images/ removed, run from generated
+views, scored at the original evaluation cameras, against the captured all-views run;
+with the share of object Gaussians seen in >= 3 views against a dense reference (every
+candidate and every captured view).
+
 split (after a kept budget run): where a budget loses. The budgeted run again with the
 instance groups of the all-views run given (grouping from every view's masks, detections
 and VASD from the model views only), against both runs.
@@ -124,9 +131,108 @@ def split(keep: str, fractions: list[int], preset: str, seeds: list[int]) -> dic
     return {"per_seed": out}
 
 
+def _seen_counts(st, cameras, objects: np.ndarray, max_side: int = 256) -> np.ndarray:
+    """[N] in how many of ``cameras`` each object Gaussian is seen (blending weight >= 0.1,
+    the views stage's rule), rendered at most ``max_side`` pixels."""
+    import torch
+
+    from gaussdet.render.view import render_view
+
+    c = np.zeros(len(objects), np.int32)
+    for cam in cameras:
+        s = min(1.0, max_side / max(cam.width, cam.height))
+        with torch.no_grad():
+            w = render_view(st, cam.scaled(s) if s < 1 else cam).max_weight.cpu().numpy()
+        c += (w >= 0.1) & objects
+    return c
+
+
+def generated(preset: str, seeds: list[int], keep: str, counts: list[int | None]) -> dict:
+    """Per seed: the scene with cameras.json and images/ removed, run from generated
+    views (the same number as the captured views unless ``counts``), scored at the
+    original evaluation cameras, against the captured all-views run of --part budget."""
+    import shutil
+
+    from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
+    from gaussdet.eval.ablations import run_variants
+    from gaussdet.io.cameras import load_cameras
+    from gaussdet.synth.scene import make_scene
+    from gaussdet.synth.write import write_scene
+    from gaussdet.views import GenerateConfig, candidate_cameras, frame_scene
+
+    out: dict = {}
+    for seed in seeds:
+        root = Path(keep) / f"{preset}_{seed}"
+        sd = root / "scene"
+        if not (sd / "gt" / "scene.json").is_file():
+            write_scene(make_scene(preset, seed), sd, progress=False)
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+        captured = sorted(load_cameras(sd / "cameras.json"), key=lambda c: c.name)
+        eval_cams = [c for c in captured if c.name in set(gt["eval_frames"])]
+        bare = root / "bare"  # the same Gaussians and ground truth, no cameras, no images
+        if not bare.is_dir():
+            shutil.copytree(sd / "point_cloud", bare / "point_cloud")
+            shutil.copytree(sd / "gt", bare / "gt", ignore=shutil.ignore_patterns("instance_masks"))
+        c0 = captured[0]
+        fov = float(np.degrees(2 * np.arctan(c0.width / 2 / c0.K[0, 0])))
+        rows = {}
+        if (root / "result_1.json").is_file():
+            rows["captured (all views)"] = json.loads((root / "result_1.json").read_text())
+        objects = None
+        for count in counts:
+            n = len(captured) if count is None else count
+            name = f"generated {n}"
+            done = root / f"generated_{n}.json"
+            if done.is_file():
+                rows[name] = json.loads(done.read_text())
+                continue
+            gcfg = GenerateConfig(count=n, size=(c0.width, c0.height), fov=round(fov, 2))
+            base = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
+                             masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
+                             seed=seed, generated_views=gcfg)
+            t = time.perf_counter()
+            pipe = Pipeline(open_scene(bare), base, root / f"gen_{n}", progress=False, log=lambda *a: None)
+            pipe.run(write_outputs=False)
+            table = run_variants(pipe, eval_cams, root / f"gen_eval_{n}", sd / "gt" / "lerf_ovs",
+                                 sd / "gt" / "ref_lerf", ("gaussdet",))["gaussdet"]
+            seconds = round(time.perf_counter() - t, 1)
+            sel = json.loads((root / f"gen_{n}" / "views" / "views.json").read_text())
+            # coverage against a dense reference: every candidate and every captured view
+            st = pipe.scene_tensors
+            if objects is None:
+                inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
+                objects = (inst >= 0) & (st.opacities.cpu().numpy() >= 0.5)
+            fr = frame_scene(st.means.cpu().numpy(), st.opacities.cpu().numpy(), gcfg, st.scales.cpu().numpy())
+            ref = _seen_counts(st, candidate_cameras(fr, gcfg)[0] + captured, objects)
+            gen = _seen_counts(st, pipe.scene.cameras, objects)
+            cap = _seen_counts(st, captured, objects)
+            ref3 = ref >= 3
+            row = {"model_views": len(pipe.scene.cameras), "lerf_ovs_miou": round(table["lerf_ovs_miou"], 4),
+                   "ref_lerf_miou": round(table["ref_lerf_miou"], 4),
+                   "calls": {"sam_images": len(pipe.scene.cameras),
+                             "qwen_calls": len(pipe.scene.cameras) * (len(base.labels) + len(sents))},
+                   "kept_families": sel["generated"]["kept_families"], "candidates": len(sel["candidates"]),
+                   "coverage": sel["coverage"],
+                   "object_gaussians_seen_ge3_vs_dense_reference": {
+                       "generated": round(float((gen[ref3] >= 3).mean()), 4),
+                       "captured": round(float((cap[ref3] >= 3).mean()), 4),
+                       "reference_views": len(candidate_cameras(fr, gcfg)[0]) + len(captured),
+                       "reference_sees_ge3": round(float(ref3.sum() / max(objects.sum(), 1)), 4)},
+                   "seconds": seconds, "timings": {k: round(v, 1) for k, v in pipe.timings.items()}}
+            done.write_text(json.dumps(row, indent=1))
+            rows[name] = row
+        out[root.name] = rows
+    return {"preset": preset, "seeds": seeds, "per_seed": out,
+            "note": "simulated detector and masks at default noise, rendered at the generated cameras; masks scored "
+                    "at the original evaluation cameras (never seen by the models in the generated runs); captured "
+                    "numbers from --part budget's kept all-views run"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["budget", "split"], default="budget")
+    ap.add_argument("--part", choices=["budget", "split", "generated"], default="budget")
+    ap.add_argument("--counts", default="same", help="--part generated: views to generate ('same' = as captured)")
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--fractions", default="1,2,4,8", help="1 = all views, k = 1/k of them")
@@ -134,7 +240,13 @@ def main() -> None:
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     fr = [int(f) for f in a.fractions.split(",")]
-    if a.part == "split":
+    if a.part == "generated":
+        if not a.keep:
+            ap.error("--part generated keeps its runs: give --keep DIR")
+        counts = [None if c == "same" else int(c) for c in a.counts.split(",")]
+        res = {"benchmark": "views", "part": "generated", "machine": machine(),
+               **generated(a.preset, seeds, a.keep, counts)}
+    elif a.part == "split":
         if not a.keep:
             ap.error("--part split reads a kept budget run: give --keep DIR")
         res = {"benchmark": "views", "part": "split", "machine": machine(),

@@ -25,6 +25,7 @@ _PUBLIC = {
     "Scene": "gaussdet.io.scene", "SceneConfig": "gaussdet.io.scene", "open_scene": "gaussdet.io.scene",
     "Pipeline": "gaussdet.pipeline", "RunResult": "gaussdet.pipeline", "Selection": "gaussdet.pipeline",
     "QueryConfig": "gaussdet.query.score", "RunStore": "gaussdet.store", "VASDConfig": "gaussdet.vasd.stats",
+    "GenerateConfig": "gaussdet.views", "ViewsConfig": "gaussdet.views", "generate_views": "gaussdet.views",
 }
 
 __all__ = sorted([*_PUBLIC, "__version__"])

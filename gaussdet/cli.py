@@ -30,6 +30,7 @@ DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "simulated",
 SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"
+UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # = gaussdet.views.UP_CHOICES (tested)
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -104,6 +105,12 @@ def cmd_info(args) -> int:
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     if args.json:
+        if not scene.cameras:
+            from gaussdet.views.generate import GenerateConfig, frame_scene
+
+            g = scene.gaussians
+            info["generated_views"] = {"count": GenerateConfig().count,
+                                       **frame_scene(g.means, g.opacities, scales=g.scales).to_json()}
         print(json.dumps(info))
         return 0
     for k, v in _clean(info).items():
@@ -115,13 +122,91 @@ def cmd_info(args) -> int:
             v = ", ".join(f"{a} {b}" for a, b in v.items())
         print(f"{k:>18}: {v}")
     if not scene.cameras:
-        verdict = "Gaussians only: give cameras (--cameras FILE, or a scene folder) to run GaussDet"
+        from gaussdet.views.generate import GenerateConfig, describe, frame_scene
+
+        gcfg = GenerateConfig()
+        g = scene.gaussians
+        line = describe(frame_scene(g.means, g.opacities, gcfg, g.scales), gcfg)
+        if not args.json:
+            print(f"{'generated views':>18}: {line}")
+        verdict = (f"Gaussians only: 'gaussdet run' generates {gcfg.count} views into OUT/views/ ('gaussdet views "
+                   f"SCENE --out V' makes them alone; or give --cameras FILE)")
     elif warnings:
         verdict = "check the warnings above before running GaussDet"
     else:
         verdict = "ready for 'gaussdet run'" if args.no_check or "alignment" in info else "ready"
     print(f"{'verdict':>18}: {verdict}")
     return 0
+
+
+def _generate_config(args, count=None):
+    from gaussdet.views.generate import GenerateConfig
+
+    d = GenerateConfig()
+    return GenerateConfig(count=count if count is not None else d.count,
+                          size=tuple(args.view_size) if args.view_size else d.size,
+                          fov=args.fov if args.fov is not None else d.fov, up=args.up or d.up)
+
+
+def cmd_views(args) -> int:
+    from gaussdet.io.scene import open_scene
+    from gaussdet.views.generate import generate_views
+
+    cfg = _generate_config(args, args.count)
+    scene = open_scene(_scene_config(args))
+    if scene.cameras:
+        print(f"note: {args.scene} has {len(scene.cameras)} cameras of its own; generating views from its Gaussians "
+              f"anyway")
+    _threads(args.threads)
+    gv = generate_views(scene.gaussians, cfg, args.out, progress=True)
+    cov, fr = gv.selection.coverage, gv.framing
+    kept = ", ".join(f"{n} {f}" for f, n in gv.selection.generated["kept_families"].items())
+    print(f"wrote {len(gv.cameras)} views ({kept}) of {len(gv.selection.candidates)} candidates -> {args.out} "
+          f"(cameras.json, images/, views.json)")
+    print(f"  up {fr['up']} ({fr['up_rule']}); opaque Gaussians seen in >= 1 / >= 3 views: "
+          f"{cov['chosen_seen_ge1']:.1%} / {cov['chosen_seen_ge3']:.1%} (all candidates: "
+          f"{cov['candidates_seen_ge1']:.1%} / {cov['candidates_seen_ge3']:.1%})")
+    ply = f" --ply {args.scene}" if Path(args.scene).is_file() else ""
+    print(f"next: gaussdet run {args.out}{ply} --out OUT --labels ...")
+    return 0
+
+
+def _view_size(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of pixels, got '{v}'") from None
+    if not 16 <= n <= 8192:
+        raise argparse.ArgumentTypeError(f"image sides must be in 16..8192 pixels, got {n}")
+    return n
+
+
+def _fov(v: str) -> float:
+    try:
+        f = float(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees, got '{v}'") from None
+    if not 10.0 <= f <= 150.0:
+        raise argparse.ArgumentTypeError(f"the field of view must be in 10..150 degrees, got {v}")
+    return f
+
+
+def _count(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of views, got '{v}'") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"the number of views must be >= 1, got {n}")
+    return n
+
+
+def _generate_opts(p, size_flag: str) -> None:
+    p.add_argument(size_flag, dest="view_size", type=_view_size, nargs=2, metavar=("W", "H"),
+                   help="size of the generated images (default: 640 480)")
+    p.add_argument("--fov", type=_fov, help="horizontal field of view of the generated views, degrees (default: 60)")
+    p.add_argument("--up", choices=UP_CHOICES, help="the scene's up axis for the generated views (default: auto, "
+                                                    "the flattest direction; see gaussdet.views.generate)")
 
 
 def cmd_render(args) -> int:
@@ -371,7 +456,7 @@ def run_config(args) -> RunConfig:
         vasd=VASDConfig(sbr=not args.no_sbr, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
         label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format,
-        model_views=args.model_views)
+        model_views=args.model_views, generated_views=_generate_config(args))
     if args.paper:
         cfg = cfg.paper()
     v, q = cfg.vasd, cfg.query  # explicit choices win over the preset
@@ -490,6 +575,8 @@ def cmd_query(args) -> int:
         raise GaussDetError("--remove takes one query and --out FILE (the scene without that selection)")
     if args.out_file and not args.remove:
         raise GaussDetError("--out FILE is the output of --remove")
+    if args.masks_out and not args.cameras:
+        raise GaussDetError("--masks-out is the folder of --cameras' masks")
     if args.remove:
         from gaussdet.io.splats import format_for_path
 
@@ -515,7 +602,12 @@ def cmd_query(args) -> int:
         r = results[args.text[0]]
         path = write_gaussians(args.out_file, pipe.scene.gaussians.subset(~r.selected))
         print(f"wrote {len(pipe.scene.gaussians) - int(r.selected.sum())} Gaussians (without '{args.text[0]}') -> {path}")
-    if args.views:
+    if args.cameras:
+        cams = pipe.cameras_from(args.cameras, None if args.views in (None, "all") else args.views.split(","))
+        root = Path(args.masks_out) if args.masks_out else None
+        pipe.render_masks(results, cams, root)
+        print(f"masks at {len(cams)} cameras of {args.cameras} -> {root or pipe.store.out / 'masks'}")
+    elif args.views:
         views = [c.name for c in pipe.scene.cameras] if args.views == "all" else args.views.split(",")
         pipe.render_masks(results, views)
     return 0
@@ -573,7 +665,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", help="views for the mask PNGs, comma-separated (default: all)")
     p.add_argument("--model-views", type=_model_views, default=None, metavar="N|all",
                    help="views SAM and the detector see, chosen by coverage of the opaque Gaussians (OUT/views.json); "
-                        "masks and overlays are still rendered for any --views (default: all)")
+                        "masks and overlays are still rendered for any --views (default: all; a scene without "
+                        "cameras: the number of views generated, 48)")
+    _generate_opts(p, "--view-size")
     p.add_argument("--segment-format", default="ply", choices=SEGMENT_FORMATS,
                    help="format of OUT/segments/ (compressed-ply, spz and sog open in web viewers as they are)")
     p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
@@ -637,6 +731,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.5 = half size)")
     p.add_argument("--background", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("R", "G", "B"))
     p.set_defaults(func=cmd_render)
+
+    p = _sub(sub, "views", "cameras and images for a splat without cameras: a scene folder for 'gaussdet run'",
+             "gaussdet views fused.ply --out fused_views --count 48")
+    _scene_args(p)
+    p.add_argument("--out", required=True, help="folder for cameras.json, images/ and views.json")
+    p.add_argument("--count", type=_count, default=48, help="views to keep (what SAM and the detector will see)")
+    _generate_opts(p, "--size")
+    p.add_argument("--threads", type=int, help="CPU threads (default: one per core)")
+    p.set_defaults(func=cmd_views)
 
     p = _sub(sub, "synth", "make a synthetic benchmark scene with ground truth",
              "gaussdet synth scenes/small --preset small --seed 0")
@@ -721,6 +824,10 @@ def build_parser() -> argparse.ArgumentParser:
                         ".sog)")
     p.add_argument("--device", help="auto, cpu or cuda[:N] (default: the run's)")
     p.add_argument("--views", help="render masks for these views (comma-separated, or 'all')")
+    p.add_argument("--cameras", help="render the masks at the cameras of this file (cameras.json, transforms.json or "
+                                     "a COLMAP model: novel views, a bare splat's original captures) into "
+                                     "--masks-out; with --views, those of its cameras (default: all)")
+    p.add_argument("--masks-out", help="with --cameras: the folder of <view>/<query>.png (default: OUT/masks)")
     p.set_defaults(func=cmd_query)
 
     p = _sub(sub, "view", "browser viewer: type a query, see the Gaussians it selects", "gaussdet view out/garden")

@@ -39,6 +39,7 @@ from gaussdet.io.splats import WRITE_FORMATS
 from gaussdet.query.score import QueryConfig
 from gaussdet.utils.atomic import write_json
 from gaussdet.vasd.stats import VASDConfig
+from gaussdet.views.generate import GenerateConfig
 
 MASK_SOURCES = ("sam", "classical", "simulated")
 LABEL_ASSIGNMENTS = ("vasd", "bbox")
@@ -135,6 +136,7 @@ class RunConfig:
     device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
     preset: str = "default"  # "paper": built by paper() (recorded in run.json; the sub-configs say what ran)
     model_views: int | None = None  # views SAM and the detector see (None: all; gaussdet.views chooses)
+    generated_views: GenerateConfig = field(default_factory=GenerateConfig)  # a scene without cameras (OUT/views/)
     segment_format: str = "ply"  # OUT/segments/: ply | compressed-ply | spz | sog (an output choice: no stage depends on it)
 
     def __post_init__(self):

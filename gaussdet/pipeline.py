@@ -29,7 +29,7 @@ from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
 from gaussdet.grouping.groups import Groups
 from gaussdet.grouping.importers import load_given_groups
-from gaussdet.io.cameras import Camera
+from gaussdet.io.cameras import Camera, load_cameras
 from gaussdet.io.detections import Detections, read_coco
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.io.splats import write_gaussians
@@ -47,7 +47,7 @@ from gaussdet.utils.log import Messages
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
-from gaussdet.views import ViewSelection, ViewsConfig, choose_views
+from gaussdet.views import GenerateConfig, ViewSelection, ViewsConfig, choose_views, generate_views, render_images
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
@@ -135,6 +135,7 @@ class Pipeline:
         self.device = resolve_device(self.config.device)
         self.timings: dict[str, float] = {}
         self._tensors: SceneTensors | None = None
+        self._keys: dict[str, str] = {}
         self._groups = _as_groups(groups, len(scene.gaussians)) if groups is not None else None
         self._given = {"labels": detections, "referring": referring_detections}
         self._detector: Detector | None = None
@@ -142,8 +143,8 @@ class Pipeline:
         self._stats: tuple[Groups, dict[str, ViewStats]] | None = None
         self._repaired: tuple[dict, dict[str, ViewStats]] | None = None
         self._sentence_vasd: dict[str, dict[str, VASD]] = {}
-        self._keys: dict[str, str] = {}
         self._model_scene: Scene | None = None
+        self.scene = self._with_views(scene)
         self.check()
         if record:
             if not self.store.has_config():  # once per OUT: warn about misaligned cameras
@@ -235,6 +236,63 @@ class Pipeline:
                                 f"({len(uncovered)} of {len(cameras)} model views missing)", self._given_path(kind))
 
     # -- the views the models see -----------------------------------------------------------
+    def _with_views(self, scene: Scene) -> Scene:
+        """A scene without cameras gets generated views (``OUT/views/``: cameras.json,
+        images, views.json); one whose cameras have no images gets them rendered
+        (``OUT/views/images/``) when SAM, the classical masks or a real detector need them."""
+        if not scene.cameras:
+            return self._generated_scene(scene)
+        if scene.images_dir is None and self._needs_images():
+            folder = self.store.generated_views_dir / "images"
+            key = digest([self._key("gaussians"), self._key("all_cameras")])
+            st = self.store.stage("rendered images", folder, {"key": key})
+            if not st.done():
+                self.msg.info(f"no images for the {len(scene.cameras)} cameras: rendering them from the Gaussians "
+                              f"into {folder}")
+                t = time.perf_counter()
+                render_images(self.scene_tensors, scene.cameras, folder, progress=self.progress, key=key)
+                self.store.finish(st)
+                self._time("views", t)
+            return replace(scene, images_dir=folder, meta={**scene.meta, "images": "rendered", "views_key": key})
+        return scene
+
+    def _needs_images(self) -> bool:
+        c = self.config
+        masks = self._groups is None and not c.grouping.given and not c.masks.path and c.masks.source in ("sam",
+                                                                                                        "classical")
+        return masks or bool(c.detector.name and c.detector.name != "simulated")
+
+    def generation_config(self) -> GenerateConfig:
+        """How views are generated for a scene without cameras (``--model-views`` sets
+        their number)."""
+        g = self.config.generated_views
+        return g if self.config.model_views is None else replace(g, count=self.config.model_views)
+
+    def _generated_scene(self, scene: Scene) -> Scene:
+        gcfg = self.generation_config()
+        folder = self.store.generated_views_dir
+        key = digest([self._key("gaussians"), asdict(gcfg)])
+        st = self.store.stage("generated views", folder / "views.json", {"key": key})
+        t = time.perf_counter()
+        if st.done():
+            cams = sorted(load_cameras(folder / "cameras.json"), key=lambda c: c.name)
+            render_images(self.scene_tensors, cams, folder / "images", progress=self.progress, key=key)  # if interrupted
+        else:
+            self.msg.info(f"no cameras: generating {gcfg.count} views from the Gaussians into {folder} "
+                          f"(gaussdet views; {gcfg.size[0]}x{gcfg.size[1]}, fov {gcfg.fov:g} deg)")
+            gv = generate_views(self.scene_tensors, gcfg, folder, progress=self.progress, key=key)
+            cams = sorted(gv.cameras, key=lambda c: c.name)
+            cov = gv.selection.coverage
+            self.msg.info(f"generated views: {len(cams)} kept of {len(gv.selection.candidates)} candidates "
+                          f"({', '.join(f'{n} {f}' for f, n in gv.selection.generated['kept_families'].items())}); "
+                          f"opaque Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
+                          f"{cov['chosen_seen_ge3']:.1%}")
+            self.store.finish(st)
+        self._time("views", t)
+        return replace(scene, cameras=cams, images_dir=folder / "images",
+                       meta={**scene.meta, "camera_source": str(folder / "cameras.json"), "views": "generated",
+                             "views_key": key})
+
     @property
     def model_scene(self) -> Scene:
         """The scene as SAM and the detector see it: its cameras limited to the model views
@@ -265,7 +323,7 @@ class Pipeline:
 
     def _choose_model_views(self) -> Scene:
         n, cams = self.config.model_views, self.scene.cameras
-        if n is not None and n >= len(cams):
+        if n is not None and n > len(cams):
             self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
         sel = self.view_selection()
         if sel is None:
@@ -423,7 +481,8 @@ class Pipeline:
         if bound:
             self.msg.info(f"detections ({what}): {bound}")
         t = time.perf_counter()
-        det = detect_scene(self.model_scene, det_obj, prompts, self.store.detection_cache, progress=self.progress,
+        cache = self.store.detection_cache_for(self.scene.meta.get("views_key"))
+        det = detect_scene(self.model_scene, det_obj, prompts, cache, progress=self.progress,
                            batch_size=self.config.detector.batch_size)
         dropped = det.info.get("dropped", {})
         if dropped:
@@ -553,14 +612,15 @@ class Pipeline:
         det = self.prompt_detections(text)
         return self.score(text, self.vasd(self.vasd_stats(), det), 1, prior=self.referring_prior(text))
 
-    def view_answer(self, text: str, view: str) -> QueryResult:
+    def view_answer(self, text: str, view: str | Camera) -> QueryResult:
         """A view-dependent sentence as seen from ``view``: its VASD from the votes of the
         ``config.query.view_neighbors`` views nearest ``view`` (camera position and
         direction; the view itself first), all of them counted (beyond the paper)."""
         m = self.config.query.view_neighbors
         if text not in self._sentence_vasd:
             self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
-        near = nearest_views(self.model_scene.cameras, self.scene.camera(view), m)  # rows of the model views
+        cam = view if isinstance(view, Camera) else self.scene.camera(view)
+        near = nearest_views(self.model_scene.cameras, cam, m)  # rows of the model views
         vcfg = self.config.vasd
         local = {}
         for lv, v in self._sentence_vasd[text].items():
@@ -649,10 +709,25 @@ class Pipeline:
         self.render_masks(results, views)
         self._time("outputs", t)
 
-    def render_masks(self, results: dict[str, QueryResult], views: list[str], root: Path | None = None,
+    def cameras_from(self, path, names: list[str] | None = None) -> list[Camera]:
+        """Cameras of another camera file (``cameras.json``, ``transforms.json``, a COLMAP
+        model), in the scene's frame: novel views, or a bare splat's original captures.
+        ``names``: only these (each must be in the file)."""
+        cams = sorted(load_cameras(path), key=lambda c: c.name)
+        if names is not None:
+            by = {c.name: c for c in cams}
+            missing = [n for n in names if n not in by]
+            if missing:
+                raise GaussDetError(f"no camera named '{missing[0]}' in the camera file", path)
+            cams = [by[n] for n in names]
+        return cams
+
+    def render_masks(self, results: dict[str, QueryResult], views: list[str | Camera], root: Path | None = None,
                      overlays: bool = True) -> None:
-        """Masks of every query in ``views`` under ``root`` (default OUT/masks): all queries
-        of a view in one render, one channel per query (selected = 1)."""
+        """Masks of every query in ``views`` (names of the scene's cameras, or
+        :class:`Camera` objects from anywhere) under ``root`` (default OUT/masks): all
+        queries of a view in one render, one channel per query (selected = 1); the same
+        rule at every camera."""
         queries = list(results)
         if not queries:
             return
@@ -660,15 +735,15 @@ class Pipeline:
         sel = torch.as_tensor(np.stack([results[q].selected for q in queries], 1).astype(np.float32),
                               device=st.means.device)
         local = [qi for qi, q in enumerate(queries) if self.is_view_dependent(q)]
-        for vi, name in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not self.progress)):
-            cam = self.scene.camera(name)
+        for vi, view in enumerate(tqdm(views, desc="rendering query masks", unit="view", disable=not self.progress)):
+            cam = view if isinstance(view, Camera) else self.scene.camera(view)
             if local:  # view-dependent sentences: this view's own answer
                 sel = sel.clone()
                 for qi in local:
-                    sel[:, qi] = torch.as_tensor(self.view_answer(queries[qi], name).selected, device=sel.device)
+                    sel[:, qi] = torch.as_tensor(self.view_answer(queries[qi], cam).selected, device=sel.device)
             img = render_view(st, cam, features=sel).colors.cpu().numpy()
             rgb = None
-            if overlays and vi < OVERLAY_VIEWS:
+            if overlays and vi < OVERLAY_VIEWS and not isinstance(view, Camera):
                 try:
                     rgb = self.scene.load_image(cam)
                 except GaussDetError:
@@ -702,8 +777,7 @@ def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress:
     check_mask_source(scene, cfg)
     if cfg.source == "simulated":
         Messages(log).warning("masks: simulated SAM-like masks from the synthetic ground truth (a simulation, not SAM)")
-        return simulated_masks(scene.root, out_dir, seed=seed, progress=progress,
-                               frames=[c.name for c in scene.cameras])
+        return simulated_masks(scene.root, out_dir, seed=seed, progress=progress, cameras=scene.cameras)
     if cfg.source == "classical":
         return write_classical_masks(scene, out_dir, progress=progress)
     if cfg.source == "sam":
@@ -727,7 +801,7 @@ def resolve_device(device: str) -> torch.device:
 def build_detector(cfg: DetectorConfig, scene: Scene, seed: int = 0) -> Detector:
     """The backend of ``cfg`` (the simulated one reads the synthetic scene's ground truth)."""
     if cfg.name == "simulated":
-        return make_detector("simulated", scene_dir=scene.root, seed=seed)
+        return make_detector("simulated", scene_dir=scene.root, seed=seed, cameras=scene.cameras)
     return make_detector(cfg.name, **cfg.options())
 
 

@@ -7,13 +7,16 @@ Layout (a contract)::
     OUT/queries.json                  text -> file stem of every query answered here
     OUT/views.json                    the model views: candidates, chosen views, coverage
                                       (with RunConfig.model_views; gaussdet.views)
+    OUT/views/                        views made here (gaussdet.views.generate): for a scene
+                                      without cameras, cameras.json + images/ + views.json;
+                                      for cameras without images, images/
     OUT/instance_masks/<view>_s.npy   2D masks (when made here)
     OUT/grouping/groups.npz           instance groups (grouping_kmeans/ for k-means)
     OUT/grouping/features.npz         trained instance features (a resumable checkpoint)
     OUT/detections/labels.json        COCO detections of the label space
     OUT/detections/referring.json     COCO detections of the referring sentences
     OUT/detections/ondemand/<key>.json  detections of prompts asked after the run
-    OUT/detections/cache/             per-image detector cache
+    OUT/detections/cache/             per-image detector cache (views-<key>/ for OUT/views/)
     OUT/vasd/views[_tag]_<level>.npz  per-view validity / significance / visibility
     OUT/vasd/labels_<level>.npz       VASD of the label space
     OUT/query/knn.npz                 16-NN graph for the bilateral filter
@@ -273,6 +276,17 @@ class RunStore:
     @property
     def detection_cache(self) -> Path:
         return self.out / "detections" / "cache"
+
+    def detection_cache_for(self, views_key: str | None) -> Path:
+        """The per-image detection cache; images made here (generated or rendered views)
+        get one of their own per content key, since their names do not change with it."""
+        return self.detection_cache if views_key is None else self.detection_cache / f"views-{views_key[:16]}"
+
+    @property
+    def generated_views_dir(self) -> Path:
+        """OUT/views/: generated cameras, images and views.json (a scene without cameras),
+        or the rendered images of cameras without them."""
+        return self.out / "views"
 
     def ondemand_path(self, key: str) -> Path:
         return self.out / "detections" / "ondemand" / f"{key}.json"

@@ -49,9 +49,11 @@ def test_unknown_public_name_is_an_attribute_error():
 
 
 def test_choice_lists_match_the_registry_and_presets():
-    from gaussdet.cli import DETECTOR_NAMES, SYNTH_PRESETS
+    from gaussdet.cli import DETECTOR_NAMES, SYNTH_PRESETS, UP_CHOICES
     from gaussdet.detect import available_detectors
     from gaussdet.synth.scene import PRESETS
+    from gaussdet.views import UP_CHOICES as VIEWS_UP
 
     assert list(DETECTOR_NAMES) == available_detectors()
     assert list(SYNTH_PRESETS) == list(PRESETS)
+    assert UP_CHOICES == VIEWS_UP

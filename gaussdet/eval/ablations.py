@@ -94,7 +94,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
 
 def run_variants(pipe: Pipeline, views: list[str], out_root: str | Path, lerf_labels: str | Path | None,
                  ref_annotations: str | Path | None, variants=DEFAULT_VARIANTS, kmeans_k: int | None = None) -> dict:
-    """Answer every variant's queries on ``pipe``'s OUT, render their masks under
+    """Answer every variant's queries on ``pipe``'s OUT, render their masks at ``views``
+    (camera names, or :class:`Camera` objects from anywhere) under
     ``out_root/<variant>/masks`` and score them. Returns variant -> numbers."""
     out_root = Path(out_root)
     groups = pipe.groups()
@@ -111,7 +112,7 @@ def run_variants(pipe: Pipeline, views: list[str], out_root: str | Path, lerf_la
         if lerf_labels is not None:
             entry["lerf_ovs_miou"] = evaluate_lerf_ovs(mdir, lerf_labels)["miou"]
         if ref_annotations is not None and pipe.config.referring:
-            r = evaluate_ref_lerf(mdir, ref_annotations, frames=views)
+            r = evaluate_ref_lerf(mdir, ref_annotations, frames=[getattr(v, "name", v) for v in views])
             entry["ref_lerf_miou"] = r["miou"]
             entry["ref_lerf_miou_refersplat"] = r["miou_refersplat"]
         report[name] = entry

@@ -14,21 +14,28 @@ from pathlib import Path
 
 from gaussdet.detect.base import Detected, Detector
 from gaussdet.errors import GaussDetError
+from gaussdet.io.cameras import Camera
 from gaussdet.io.detections import ImageDetections
-from gaussdet.synth.sources import DetectorNoise, load_gt, simulated_detections, simulated_referring
+from gaussdet.synth.sources import DetectorNoise, load_gt, scene_cameras, simulated_detections, simulated_referring
 
 
 class SimulatedDetector(Detector):
-    def __init__(self, scene_dir: str | Path | None = None, seed: int = 0, **noise):
+    def __init__(self, scene_dir: str | Path | None = None, seed: int = 0, cameras: list[Camera] | None = None,
+                 **noise):
+        """``cameras``: the views it will be asked about by name (default: the scene's own)."""
         if scene_dir is None:
             raise GaussDetError("the simulated detector needs a synthetic scene (made by 'gaussdet synth')")
         self.scene_dir = Path(scene_dir)
+        self.cameras = {c.name: c for c in (scene_cameras(self.scene_dir) if cameras is None else cameras)}
         self.gt = load_gt(self.scene_dir)
-        self.noise = DetectorNoise(**noise)
+        self.noise = DetectorNoise(**{**self.gt.get("detector_noise", {}), **noise})  # the preset's, then the caller's
+        self.referring = dict(self.gt.get("referring_noise", {}))
         self.seed = seed
         self._refs = {e["sentence"] for e in self.gt["referring"]}
-        super().__init__("simulated", {"scene": str(self.scene_dir.resolve()), "seed": seed,
-                                       "noise": self.noise.__dict__}, simulated=True, per_prompt=True)
+        cfg = {"scene": str(self.scene_dir.resolve()), "seed": seed, "noise": self.noise.__dict__}
+        if self.referring:  # (absent for the presets with default noise: their cache keys stay)
+            cfg["referring_noise"] = self.referring
+        super().__init__("simulated", cfg, simulated=True, per_prompt=True)
 
     def check_prompts(self, prompts: list[str]) -> None:
         """Refuse, before any work, a prompt the simulation cannot answer."""
@@ -41,12 +48,15 @@ class SimulatedDetector(Detector):
     def detect(self, image, prompts, image_name=""):
         h, w = image.shape[:2]
         self.check_prompts(prompts)
+        if image_name not in self.cameras:
+            raise GaussDetError(f"the simulated detector has no camera '{image_name}'")
+        cams = [self.cameras[image_name]]
         if all(p in self._refs for p in prompts) and not any(p in self.gt["object_categories"] for p in prompts):
-            det = simulated_referring(self.scene_dir, prompts, seed=self.seed, frames=[image_name])
+            det = simulated_referring(self.scene_dir, prompts, seed=self.seed, cameras=cams, **self.referring)
         else:
             unknown = [p for p in prompts if p not in self.gt["object_categories"]]
             if unknown:
                 raise GaussDetError(f"the simulated detector cannot mix categories and referring expressions in one "
                                     f"call ('{unknown[0]}')")
-            det = simulated_detections(self.scene_dir, prompts, self.noise, seed=self.seed, frames=[image_name])
+            det = simulated_detections(self.scene_dir, prompts, self.noise, seed=self.seed, cameras=cams)
         return Detected(det.images.get(image_name, ImageDetections.empty(w, h)), {})

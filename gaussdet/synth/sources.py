@@ -9,7 +9,9 @@
   default/s/m/l, global ids, -1 = none) with over- and under-segmentation.
 
 They need a scene written by ``gaussdet synth`` (its ``gt/`` folder) and say so
-otherwise. Every file they write is marked ``simulated``.
+otherwise. They work at any camera (generated or budgeted views included): the
+ground-truth instance ids are rendered there, or read from ``gt/instance_masks/`` for the
+scene's own cameras. Every file they write is marked ``simulated``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from gaussdet.errors import GaussDetError
-from gaussdet.io.cameras import read_inria_cameras
+from gaussdet.io.cameras import Camera, read_inria_cameras
 from gaussdet.io.detections import Detections, ImageDetections
 from gaussdet.io.gaussians import read_ply
 from gaussdet.io.scene import find_ply
@@ -84,6 +86,58 @@ def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
     return np.asarray(Image.open(scene_dir / "gt" / "instance_masks" / f"{frame}.png")).astype(np.int64) - 1
 
 
+def scene_cameras(scene_dir: str | os.PathLike) -> list[Camera]:
+    """The synthetic scene's own cameras (none when its cameras.json was removed)."""
+    p = Path(scene_dir) / "cameras.json"
+    return list(_read_cached(p, read_inria_cameras)) if p.is_file() else []
+
+
+def gt_instance_mask(scene_dir: str | os.PathLike, cam: Camera) -> np.ndarray:
+    """[H, W] int64 visible object instance at ``cam`` (-1 = none): the written mask for
+    one of the scene's own cameras, else rendered from the ground truth (any camera)."""
+    scene_dir = Path(scene_dir)
+    own = {c.name: c for c in scene_cameras(scene_dir)}.get(cam.name)
+    png = scene_dir / "gt" / "instance_masks" / f"{cam.name}.png"
+    if own is not None and png.is_file() and _same_camera(own, cam):
+        return instance_mask(scene_dir, cam.name)
+    return _rendered_mask(str(scene_dir.resolve()), cam.name, cam.width, cam.height,
+                          np.ascontiguousarray(cam.viewmat, np.float64).tobytes(),
+                          np.ascontiguousarray(cam.K, np.float64).tobytes()).astype(np.int64)
+
+
+def _same_camera(a: Camera, b: Camera) -> bool:
+    return (a.width, a.height) == (b.width, b.height) and np.allclose(a.viewmat, b.viewmat, atol=1e-6) \
+        and np.allclose(a.K, b.K, atol=1e-6)
+
+
+@functools.lru_cache(maxsize=256)  # the detectors ask once per image and prompt
+def _rendered_mask(scene_dir: str, name: str, w: int, h: int, viewmat: bytes, K: bytes) -> np.ndarray:
+    st, inst, n_obj = _gt_tensors(scene_dir)
+    cam = Camera(name, np.frombuffer(viewmat).reshape(4, 4).copy(), np.frombuffer(K).reshape(3, 3).copy(), w, h)
+    with torch.no_grad():
+        lab, _ = render_label_map(st, cam, inst, max(n_obj, 1))
+    return lab.numpy().astype(np.int16)
+
+
+@functools.lru_cache(maxsize=2)
+def _gt_tensors(scene_dir: str):
+    d = Path(scene_dir)
+    gt = load_gt(d)
+    ids = np.load(d / "gt" / "gaussians.npz")["instance_ids"]
+    g = read_ply(find_ply(d))
+    if len(ids) != len(g):
+        raise GaussDetError(f"gt/gaussians.npz has {len(ids)} Gaussians, the scene's PLY {len(g)}", d)
+    return scene_tensors(g), torch.as_tensor(ids.astype(np.int64)), len(gt["objects"])
+
+
+def _cameras(scene_dir: Path, cameras: list[Camera] | None, frames: list[str] | None) -> list[Camera]:
+    cams = scene_cameras(scene_dir) if cameras is None else list(cameras)
+    if frames is not None:
+        keep = set(frames)
+        cams = [c for c in cams if c.name in keep]
+    return cams
+
+
 def _bbox(mask: np.ndarray) -> np.ndarray | None:
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
@@ -101,21 +155,20 @@ def _jitter(rng, box, s, w, h):
 
 
 def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise: DetectorNoise = DetectorNoise(),
-                         seed: int = 0, frames: list[str] | None = None) -> Detections:
-    """Boxes for ``prompts`` (object categories) in every view, from the ground truth."""
+                         seed: int = 0, frames: list[str] | None = None,
+                         cameras: list[Camera] | None = None) -> Detections:
+    """Boxes for ``prompts`` (object categories) in every view (``cameras``, default the
+    scene's own; ``frames``: only these names), from the ground truth."""
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
     objs = gt["objects"]
-    cams = _read_cached(scene_dir / "cameras.json")
     det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
     pidx = {p: i for i, p in enumerate(prompts)}
-    for c in cams:
-        name = c["img_name"]
-        if frames is not None and name not in frames:
-            continue
+    for cam in _cameras(scene_dir, cameras, frames):
+        name = cam.name
         rng = np.random.default_rng([seed, zlib.crc32(name.encode()), zlib.crc32("\x1f".join(prompts).encode())])
-        w, h = c["width"], c["height"]
-        m = instance_mask(scene_dir, name)
+        w, h = cam.width, cam.height
+        m = gt_instance_mask(scene_dir, cam)
         rows = []
         boxes_here = []
         for o in objs:
@@ -149,8 +202,9 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
 
 def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_correct: float = 0.8,
                         p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0,
-                        frames: list[str] | None = None) -> Detections:
-    """A referring detector: each sentence is a prompt; one box (or none) per view."""
+                        frames: list[str] | None = None, cameras: list[Camera] | None = None) -> Detections:
+    """A referring detector: each sentence is a prompt; one box (or none) per view
+    (``cameras``, default the scene's own)."""
 
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
@@ -162,13 +216,10 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
         raise GaussDetError(f"the simulated referring detector only knows this scene's generated expressions; "
                             f"unknown: '{unknown[0]}'", scene_dir / "gt" / "scene.json")
     objs = gt["objects"]
-    cams = _read_cached(scene_dir / "cameras.json", read_inria_cameras)
     det = Detections(list(sentences), {}, {"detector": "simulated-referring", "simulated": True,
                                            "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed})
-    for cam in cams:
-        if frames is not None and cam.name not in frames:
-            continue
-        m = instance_mask(scene_dir, cam.name)
+    for cam in _cameras(scene_dir, cameras, frames):
+        m = gt_instance_mask(scene_dir, cam)
         ids, counts = np.unique(m[m >= 0], return_counts=True)
         visible = dict(zip(ids.tolist(), counts.tolist()))
         rows = []
@@ -198,8 +249,10 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
 
 
 def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise = MaskNoise(),
-                    seed: int = 0, progress: bool = True, frames: list[str] | None = None) -> Path:
-    """Write ``<frame>_s.npy`` SAM-like masks for every view (see module docstring).
+                    seed: int = 0, progress: bool = True, frames: list[str] | None = None,
+                    cameras: list[Camera] | None = None) -> Path:
+    """Write ``<frame>_s.npy`` SAM-like masks for every view (``cameras``, default the
+    scene's own; ``frames``: only these names; see the module docstring).
 
     Levels: s = object parts (each object split in two across its centroid) and
     structure pieces; m = objects and structures; l = stacks merged (an apple with its
@@ -219,16 +272,16 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
     st = scene_tensors(g_model)
     labels_t = torch.as_tensor(piece)
     stack_of = {o["instance"]: (o["support"] if o["support"] is not None else o["instance"]) for o in objs}
-    cams = read_inria_cameras(scene_dir / "cameras.json")
+    own = {c.name: i for i, c in enumerate(scene_cameras(scene_dir))}
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "simulated.json", {"source": "simulated SAM-like masks (gaussdet)", "simulated": True,
                                             "noise": asdict(noise), "seed": seed})
-    todo = [(ci, cam) for ci, cam in enumerate(cams) if frames is None or cam.name in set(frames)]
-    for ci, cam in tqdm(todo, desc="simulated masks", unit="view", disable=not progress):
-        path = out_dir / f"{cam.name}_s.npy"  # ci: the view's index among all, so a subset's masks are the same
+    for cam in tqdm(_cameras(scene_dir, cameras, frames), desc="simulated masks", unit="view", disable=not progress):
+        path = out_dir / f"{cam.name}_s.npy"
         if path.is_file():
             continue
-        rng = np.random.default_rng([seed, ci])
+        # the view's index among the scene's own cameras (a subset's masks are the same), else its name
+        rng = np.random.default_rng([seed, own[cam.name] if cam.name in own else 1_000_000 + zlib.crc32(cam.name.encode())])
         lab, _ = render_label_map(st, cam, labels_t, n_obj + 6)
         lab = lab.numpy()
         m_masks, s_masks, l_masks = [], [], []

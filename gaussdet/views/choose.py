@@ -1,4 +1,4 @@
-"""The views the models see: which cameras SAM and the detector are run on.
+"""The model views: which of the candidate cameras SAM and the detector are run on.
 
 A run's cost is its model calls (one SAM pass per image, one detector call per image
 and prompt), so the views stage chooses, among candidate cameras, the ``count`` views
@@ -73,6 +73,7 @@ class ViewSelection:
     model_views: list[str]  # in the order chosen
     coverage: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
+    generated: dict = field(default_factory=dict)  # generated views: framing, families (gaussdet.views.generate)
 
     def save(self, path: str | os.PathLike) -> None:
         write_json(path, asdict(self))
@@ -82,7 +83,7 @@ class ViewSelection:
         try:
             d = json.loads(Path(path).read_text())
             sel = cls(list(d["candidates"]), list(d["model_views"]), dict(d.get("coverage", {})),
-                      dict(d.get("config", {})))
+                      dict(d.get("config", {})), dict(d.get("generated", {})))
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise GaussDetError(f"not a views.json ({type(e).__name__}: {e})", path) from None
         if not set(sel.model_views) <= set(sel.candidates):
@@ -91,7 +92,7 @@ class ViewSelection:
 
 
 def choose_views(st: SceneTensors, cameras: list[Camera], config: ViewsConfig = ViewsConfig(),
-                 progress: bool = False) -> ViewSelection:
+                 progress: bool = False, desc: str = "views: coverage") -> ViewSelection:
     """Choose ``config.count`` of ``cameras`` by coverage of the opaque Gaussians (see
     the module docstring). ``st``: the scene's tensors ([N] Gaussians); every camera is
     rendered once, downscaled to ``config.max_side``."""
@@ -103,7 +104,7 @@ def choose_views(st: SceneTensors, cameras: list[Camera], config: ViewsConfig = 
     if not opaque.any():
         raise GaussDetError(f"no Gaussian has opacity >= {config.opacity_threshold}: nothing for the views to see")
     seen_idx, seen_w = [], []
-    for cam in tqdm(cameras, desc="views: coverage", unit="view", disable=not progress):
+    for cam in tqdm(cameras, desc=desc, unit="view", disable=not progress):
         s = min(1.0, config.max_side / max(cam.width, cam.height))
         with torch.no_grad():
             w = render_view(st, cam.scaled(s) if s < 1 else cam).max_weight.cpu().numpy()
