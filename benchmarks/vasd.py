@@ -90,7 +90,8 @@ def quality(preset: str, seeds: list[int], keep: str | None) -> dict:
         mean[n] = {k: round(float(np.mean([per_seed[s]["variants"][n][k] for s in seeds])), 4)
                    for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")}
     return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
-            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+            "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json: "
+                    "detector_noise, referring_noise; empty = the defaults)"}
 
 
 def collect(keep: str) -> dict:
@@ -116,7 +117,8 @@ def collect(keep: str) -> dict:
     mean = {v: {k: round(float(np.mean([p["variants"][v][k] for p in per_seed.values()])), 4)
                 for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")} for v in BENCHMARK_VARIANTS}
     return {"seeds_scored": list(per_seed), "mean": mean, "per_seed": per_seed,
-            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+            "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json: "
+                    "detector_noise, referring_noise; empty = the defaults)"}
 
 
 def filter_variants(keep: str) -> dict:
@@ -139,7 +141,8 @@ def filter_variants(keep: str) -> dict:
     mean = {n: {k: round(float(np.mean([t[n][k] for t in per_seed.values()])), 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
             for n in names}
     return {"mean": mean, "per_seed": per_seed,
-            "note": "simulated detector and masks at default noise (synthetic benchmark)"}
+            "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json: "
+                    "detector_noise, referring_noise; empty = the defaults)"}
 
 
 def repair_purity(keep: str) -> dict:

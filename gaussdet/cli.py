@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 # command imports what it uses when it runs. These two lists are the registry's and the
 # synthetic presets' names; tests/test_cli_startup.py checks they stay equal.
 DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "simulated", "yolo-world")
-SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered")
+SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"
 UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # = gaussdet.views.UP_CHOICES (tested)

@@ -32,6 +32,11 @@ class Preset:
     table: tuple[float, float] = (1.0, 0.7)
     duplicates: float = 0.4  # fraction of objects that repeat an earlier category
     stack_fraction: float = 0.2
+    adjacent: bool = False  # place each object touching one already on the table (no gaps)
+    # the simulated sources' noise for this preset (recorded in gt/scene.json): DetectorNoise
+    # fields, and the referring detector's p_correct / p_distractor; () = their defaults
+    detector_noise: tuple = ()
+    referring_noise: tuple = ()
 
 
 PRESETS = {
@@ -39,6 +44,13 @@ PRESETS = {
     "small": Preset(10, 24, 240, 180, 0.010, 0.05, (0.9, 0.6)),
     "medium": Preset(24, 60, 320, 240, 0.009, 0.045, (1.3, 0.85)),
     "cluttered": Preset(60, 120, 320, 240, 0.008, 0.045, (1.8, 1.1), 0.5, 0.25),
+    # touching objects, stacks, repeats told apart by colour and place, a noisier detector
+    # (a quarter of boxes missed, 10% confused, 8% jitter, half the images with a false box;
+    # the referring detector right 70% of the time, a same-category distractor 15%)
+    "dense": Preset(40, 96, 256, 192, 0.008, 0.045, (1.3, 0.85), 0.5, 0.35, adjacent=True,
+                    detector_noise=(("jitter", 0.08), ("miss_rate", 0.25), ("false_positives", 0.69),
+                                    ("confusion", 0.10)),
+                    referring_noise=(("p_correct", 0.7), ("p_distractor", 0.5))),
 }
 
 
@@ -131,7 +143,8 @@ def make_scene(preset: str = "small", seed: int = 0, n_objects: int | None = Non
                          len(cat_names) + np.maximum(struct, 0)).astype(np.int32)
     cams = _cameras(rng, pr, nv=pr.n_views if n_views is None else n_views)
     return SynthScene(g, cams, objects, inst.astype(np.int32), class_ids, struct.astype(np.int32), classes, preset, seed,
-                      meta={"table_z": TABLE_Z, "table_size": pr.table})
+                      meta={"table_z": TABLE_Z, "table_size": pr.table, "detector_noise": dict(pr.detector_noise),
+                            "referring_noise": dict(pr.referring_noise)})
 
 
 def _place_objects(rng, pr: Preset, nobj: int) -> list[SynthObject]:
@@ -163,14 +176,19 @@ def _place_objects(rng, pr: Preset, nobj: int) -> list[SynthObject]:
             pos = s.position + [0, 0, s.height]
             objects.append(SynthObject(i, cat, color, size, pos, radius, height, support=s.instance))
             continue
-        for _ in range(400):
-            xy = rng.uniform([-tx + radius, -ty + radius], [tx - radius, ty - radius])
-            touching = rng.random() < 0.15
-            gap = 0.0 if touching else 0.02
-            if all(np.hypot(*(xy - o.position[:2])) >= radius + o.radius + gap for o in objects if o.support is None):
-                break
+        if pr.adjacent:
+            xy = _adjacent_spot(rng, objects, radius, tx, ty)
+            if xy is None:
+                continue  # table full
         else:
-            continue  # table full
+            for _ in range(400):
+                xy = rng.uniform([-tx + radius, -ty + radius], [tx - radius, ty - radius])
+                touching = rng.random() < 0.15
+                gap = 0.0 if touching else 0.02
+                if all(np.hypot(*(xy - o.position[:2])) >= radius + o.radius + gap for o in objects if o.support is None):
+                    break
+            else:
+                continue  # table full
         objects.append(SynthObject(i, cat, color, size, np.array([xy[0], xy[1], TABLE_Z]), radius, height))
     for k, o in enumerate(objects):  # dense instance ids
         if o.support is not None:
@@ -178,6 +196,25 @@ def _place_objects(rng, pr: Preset, nobj: int) -> list[SynthObject]:
     for k, o in enumerate(objects):
         o.instance = k
     return objects
+
+
+def _adjacent_spot(rng, objects: list[SynthObject], radius: float, tx: float, ty: float) -> np.ndarray | None:
+    """A free spot on the table touching an object already standing on it (the first
+    object anywhere); None when there is none."""
+    bases = [o for o in objects if o.support is None]
+    lo, hi = np.array([-tx + radius, -ty + radius]), np.array([tx - radius, ty - radius])
+    for attempt in range(400):
+        if not bases:
+            xy = rng.uniform(lo, hi)
+        else:
+            b = bases[int(rng.integers(len(bases)))]
+            a = rng.uniform(0, 2 * np.pi)
+            xy = b.position[:2] + (radius + b.radius + 1e-3) * np.array([np.cos(a), np.sin(a)])
+            if np.any(xy < lo) or np.any(xy > hi):
+                continue
+        if all(np.hypot(*(xy - o.position[:2])) >= radius + o.radius for o in bases):
+            return xy
+    return None
 
 
 def _footprint(cat: str, s: float) -> tuple[float, float]:

@@ -62,6 +62,8 @@ def write_scene(scene: SynthScene, out: str | os.PathLike, eval_every: int = 4, 
     write_json(out / "gt" / "scene.json", {
         "synthetic": True,
         "preset": scene.preset,
+        "detector_noise": scene.meta.get("detector_noise", {}),  # the simulated sources' noise beyond their defaults
+        "referring_noise": scene.meta.get("referring_noise", {}),
         "seed": scene.seed,
         "classes": scene.classes,
         "object_categories": scene.object_categories,

@@ -51,3 +51,33 @@ def test_written_like_a_trained_scene(tiny_scene):
     for o in ann["object"]:
         assert "_" not in o["category"] and o["segmentation"].startswith(o["category"] + "_")
         assert (tiny_scene / "gt" / "ref_lerf" / "gt_mask" / o["segmentation"]).is_file() and o["sentence"]
+
+
+def test_cluttered_is_kept_as_it_was():
+    import hashlib
+
+    s = make_scene("cluttered", seed=0)  # the benchmark every published number was measured on
+    assert hashlib.sha1(s.gaussians.means.tobytes() + s.instance_ids.tobytes()).hexdigest()[:16] == "3f013eaa1479ee1a"
+
+
+def test_dense_preset_touching_stacks_and_its_noise(tmp_path):
+    from gaussdet.synth.detector import SimulatedDetector
+    from gaussdet.synth.sources import DetectorNoise
+
+    s = make_scene("dense", seed=1)
+    base = [o for o in s.objects if o.support is None]
+    assert len(s.objects) >= 30 and len(s.cameras) >= 90
+    assert sum(o.support is not None for o in s.objects) >= 3  # several stacks
+    for o in base:  # no gaps: every object on the table touches another one
+        gap = min(np.hypot(*(o.position[:2] - p.position[:2])) - o.radius - p.radius for p in base if p is not o)
+        assert -1e-9 <= gap < 0.005
+    assert s.meta["detector_noise"]["miss_rate"] == 0.25 and s.meta["referring_noise"]["p_correct"] == 0.7
+    np.testing.assert_array_equal(make_scene("dense", seed=1).gaussians.means, s.gaussians.means)
+    write_scene(make_scene("tiny", seed=1), tmp_path / "t", progress=False)
+    gt = json.loads((tmp_path / "t" / "gt" / "scene.json").read_text())
+    assert gt["detector_noise"] == {} and SimulatedDetector(tmp_path / "t").noise == DetectorNoise()
+    gt["detector_noise"], gt["referring_noise"] = dict(s.meta["detector_noise"]), dict(s.meta["referring_noise"])
+    (tmp_path / "t" / "gt" / "scene.json").write_text(json.dumps(gt))
+    d = SimulatedDetector(tmp_path / "t")
+    assert d.noise.miss_rate == 0.25 and d.noise.confusion == 0.10 and d.referring["p_correct"] == 0.7
+    assert d.config["referring_noise"] == {"p_correct": 0.7, "p_distractor": 0.5}
