@@ -150,6 +150,8 @@ def repair_purity(keep: str) -> dict:
     level: groups before and after, median purity of the object groups (share of a group's
     Gaussians from its majority object) and the mean over objects of their best-match IoU
     (the largest IoU, as Gaussian sets, of the object with any one group). Cached stages."""
+    from gaussdet.eval import group_quality
+
     out = {}
     for root, seed in _kept_seeds(keep):
         sd = root / "scene"
@@ -160,23 +162,8 @@ def repair_purity(keep: str) -> dict:
         after = pipe.vasd_stats()
         per_level = {}
         for lv in before:
-            row = {}
-            for tag, ids in (("before", before[lv].group_ids), ("after", after[lv].group_ids)):
-                G = int(ids.max()) + 1
-                pur = []
-                for g in range(G):
-                    u, c = np.unique(inst[ids == g], return_counts=True)
-                    if len(u) and u[c.argmax()] >= 0:
-                        pur.append(c.max() / c.sum())
-                best = []
-                for o in objects:
-                    m = inst == o
-                    gs, inter = np.unique(ids[m], return_counts=True)
-                    sizes = np.bincount(ids[ids >= 0], minlength=G)
-                    ok = gs >= 0
-                    best.append(float((inter[ok] / (m.sum() + sizes[gs[ok]] - inter[ok])).max()) if ok.any() else 0.0)
-                row[tag] = {"groups": G, "median_object_group_purity": round(float(np.median(pur)), 3),
-                            "mean_object_best_match_iou": round(float(np.mean(best)), 3)}
+            row = {tag: group_quality(ids, inst, objects)
+                   for tag, ids in (("before", before[lv].group_ids), ("after", after[lv].group_ids))}
             per_level[lv] = row
         out[root.name] = per_level
     return {"repair_purity": out}
@@ -190,6 +177,8 @@ def bbox_evidence(keep: str) -> dict:
     best-IoU detection there carries the right label. Reads the run's cached stages."""
     from gaussdet.boxes import box_iou
     from gaussdet.synth.sources import _bbox, instance_mask
+
+    from gaussdet.eval import group_quality
 
     out = {}
     for root, seed in _kept_seeds(keep):

@@ -19,6 +19,7 @@ from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
 from gaussdet.contact import contact_sheet
 from gaussdet.errors import GaussDetError
 from gaussdet.eval.ablations import DEFAULT_VARIANTS, run_variants
+from gaussdet.eval.groups import group_quality
 from gaussdet.io.scene import open_scene, read_image
 from gaussdet.pipeline import Pipeline
 from gaussdet.synth.scene import PRESETS, make_scene
@@ -56,7 +57,13 @@ def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=Non
     table = run_variants(pipe, gt["eval_frames"], out / "ablations", scene_dir / "gt" / "lerf_ovs",
                          scene_dir / "gt" / "ref_lerf", variants or DEFAULT_VARIANTS)
     timings["evaluation and ablations"] = time.perf_counter() - t
-    report = write_report(out, pipe, res, table, timings, gt, preset, seed)
+    groups = group_report(pipe, scene_dir)
+    for lv, q in groups.items():
+        b, a = q["before"], q.get("after", q["before"])
+        print(f"instance groups (level {lv}): {b['groups']} -> {a['groups']} with repair; object-group purity "
+              f"{_num(b['median_object_group_purity'])} -> {_num(a['median_object_group_purity'])}; best-match IoU "
+              f"{_num(b['mean_object_best_match_iou'])} -> {_num(a['mean_object_best_match_iou'])}")
+    report = write_report(out, pipe, res, table, timings, gt, preset, seed, groups)
     print(f"demo finished in {time.perf_counter() - t0:.0f} s: report {report}")
     g = table["gaussdet"]
     print(f"GaussDet on the simulated benchmark: LeRF-OVS mIoU {g['lerf_ovs_miou']:.3f}, "
@@ -64,7 +71,25 @@ def run_demo(out: str | Path, preset: str = "small", seed: int = 0, variants=Non
     return out
 
 
-def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, seed) -> Path:
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def group_report(pipe: Pipeline, scene_dir: Path) -> dict:
+    """Per level: the instance groups against the ground truth before and after group
+    repair (:func:`gaussdet.eval.group_quality`), so a regression shows without the
+    evaluators."""
+    inst = np.load(scene_dir / "gt" / "gaussians.npz")["instance_ids"]
+    before, after = pipe.view_stats(), pipe.vasd_stats()
+    out = {}
+    for lv in before:
+        out[lv] = {"before": group_quality(before[lv].group_ids, inst)}
+        if after is not before:
+            out[lv]["after"] = group_quality(after[lv].group_ids, inst)
+    return out
+
+
+def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, seed, groups: dict | None = None) -> Path:
     fig = out / "figures"
     fig.mkdir(parents=True, exist_ok=True)
     # 1. overlays: the first eval frame, every category query
@@ -118,6 +143,18 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
           "ones); the plain Ref-LeRF column scores every sentence.", "", "| variant | LeRF-OVS mIoU | Ref-LeRF mIoU | Ref-LeRF (ReferSplat-compatible) |",
           "|---|---|---|---|"]
     md += [f"| {names.get(k, k)} | {a:.3f} | {b:.3f} | {c:.3f} |" for k, a, b, c in rows]
+    if groups:
+        md += ["", "## Instance groups against the ground truth", "",
+               "Before and after group repair (the defaults split a group whose Gaussians' label votes disagree): "
+               "the median purity of the object groups (share of a group's Gaussians from its majority object) and "
+               "the mean over objects of their best-match IoU (largest IoU, as Gaussian sets, with any one group).",
+               "", "| level | groups | object-group purity | best-match IoU |", "|---|---|---|---|"]
+        for lv, q in groups.items():
+            b, a = q["before"], q.get("after", q["before"])
+            md.append(f"| {lv} | {b['groups']} -> {a['groups']} | {_num(b['median_object_group_purity'])} -> "
+                      f"{_num(a['median_object_group_purity'])} | {_num(b['mean_object_best_match_iou'])} -> "
+                      f"{_num(a['mean_object_best_match_iou'])} |")
+        md += ["", "(- : no group there has an object for its majority: the objects are merged into larger groups.)"]
     md += ["", "## Queries on one view", "",
            "The selection keeps the image's own colours with a yellow outline; everything else is dimmed; the "
            "ground truth is outlined in cyan. Titles give each mask's IoU with the ground truth in this view.", "",
@@ -130,7 +167,7 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
     md += ["", "Outputs: `run/scores/`, `run/segments/` (PLY, opens in any 3DGS viewer), `run/masks/`, `run/overlays/`."]
     write_text(out / "report.md", "\n".join(md) + "\n")
     write_json(out / "report.json", {"variants": table, "timings": timings, "preset": preset, "seed": seed,
-                                     "simulated_sources": True})
+                                     "groups": groups or {}, "simulated_sources": True})
     return out / "report.md"
 
 

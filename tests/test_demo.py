@@ -17,3 +17,11 @@ def test_demo_writes_its_report(tmp_path):
     assert 0.5 < g["lerf_ovs_miou"] <= 1.0
     assert paper["lerf_ovs_miou"] > rep["variants"]["no-sbr"]["lerf_ovs_miou"]  # the paper's ordering
     assert "the paper's setting (--paper)" in text
+    # the groups against the ground truth, before and after repair, in the report
+    assert "## Instance groups against the ground truth" in text
+    for lv, q in rep["groups"].items():
+        for tag in ("before", "after"):
+            p = q[tag]["median_object_group_purity"]  # None: no group has an object for its majority
+            assert (p is None or 0 < p <= 1) and 0 < q[tag]["mean_object_best_match_iou"] <= 1
+            assert (p is None) == (q[tag]["object_groups"] == 0)
+        assert q["after"]["groups"] >= q["before"]["groups"]
