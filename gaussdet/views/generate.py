@@ -162,6 +162,7 @@ def frame_scene(means: np.ndarray, opacities: np.ndarray, config: GenerateConfig
     bulk = p[inside] if inside.sum() >= 8 else p
     cell = max(float((hi - lo).max()) / GRID, 1e-12)
     ijk = np.floor((bulk - lo) / cell).astype(np.int64)
+    ijk -= ijk.min(0)  # (a bulk of under 8 Gaussians is all of them, outside the box too)
     cells, inv, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
     per = counts[inv.reshape(-1)]  # each Gaussian's cell count
     dense_cell = counts >= config.core_density * np.percentile(per, 90)
@@ -169,15 +170,15 @@ def frame_scene(means: np.ndarray, opacities: np.ndarray, config: GenerateConfig
     # (where two sparse walls meet a floor) do not set the framing
     occ = np.zeros(tuple(ijk.max(0) + 1), bool)
     occ[tuple(cells[dense_cell].T)] = True
-    lab, _n = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
+    lab, n_parts = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
     part = lab[tuple(cells.T)]  # per cell: its part (0 = not dense)
-    weight = np.bincount(part, weights=counts * dense_cell, minlength=_n + 1)
+    weight = np.bincount(part, weights=counts * dense_cell, minlength=n_parts + 1)
     keep_part = weight >= 0.05 * weight[1:].sum()
     keep_part[0] = False
     core = bulk[keep_part[part][inv.reshape(-1)]]
     clo, chi = np.percentile(core, [2, 98], axis=0)
-    # what frames a view: the opaque Gaussians within the core's box grown by a tenth a
-    # side (the core's edges are thinner than its middle, and must not be cut)
+    # what frames a view: the opaque Gaussians within the core's box grown by a twentieth
+    # a side (the core's edges are thinner than its middle, and must not be cut)
     pad = 0.05 * (chi - clo)
     inbox = ((p >= clo - pad) & (p <= chi + pad)).all(1)
     core = p[inbox]
