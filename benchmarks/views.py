@@ -204,7 +204,8 @@ def generated(preset: str, seeds: list[int], keep: str, counts: list[int | None]
                 inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
                 objects = (inst >= 0) & (st.opacities.cpu().numpy() >= 0.5)
             fr = frame_scene(st.means.cpu().numpy(), st.opacities.cpu().numpy(), gcfg, st.scales.cpu().numpy())
-            ref = _seen_counts(st, candidate_cameras(fr, gcfg)[0] + captured, objects)
+            reference = candidate_cameras(fr, gcfg)[0] + captured
+            ref = _seen_counts(st, reference, objects)
             gen = _seen_counts(st, pipe.scene.cameras, objects)
             cap = _seen_counts(st, captured, objects)
             ref3 = ref >= 3
@@ -217,7 +218,7 @@ def generated(preset: str, seeds: list[int], keep: str, counts: list[int | None]
                    "object_gaussians_seen_ge3_vs_dense_reference": {
                        "generated": round(float((gen[ref3] >= 3).mean()), 4),
                        "captured": round(float((cap[ref3] >= 3).mean()), 4),
-                       "reference_views": len(candidate_cameras(fr, gcfg)[0]) + len(captured),
+                       "reference_views": len(reference),
                        "reference_sees_ge3": round(float(ref3.sum() / max(objects.sum(), 1)), 4)},
                    "seconds": seconds, "timings": {k: round(v, 1) for k, v in pipe.timings.items()}}
             done.write_text(json.dumps(row, indent=1))

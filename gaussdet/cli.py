@@ -104,13 +104,15 @@ def cmd_info(args) -> int:
         info["alignment"] = _clean(chk)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
-    if args.json:
-        if not scene.cameras:
-            from gaussdet.views.generate import GenerateConfig, frame_scene
+    framing = None
+    if not scene.cameras:  # what 'gaussdet run' would generate
+        from gaussdet.views.generate import GenerateConfig, frame_scene
 
-            g = scene.gaussians
-            info["generated_views"] = {"count": GenerateConfig().count,
-                                       **frame_scene(g.means, g.opacities, scales=g.scales).to_json()}
+        gcfg, g = GenerateConfig(), scene.gaussians
+        framing = frame_scene(g.means, g.opacities, gcfg, g.scales)
+    if args.json:
+        if framing is not None:
+            info["generated_views"] = {"count": gcfg.count, **framing.to_json()}
         print(json.dumps(info))
         return 0
     for k, v in _clean(info).items():
@@ -121,14 +123,10 @@ def cmd_info(args) -> int:
         elif isinstance(v, dict):
             v = ", ".join(f"{a} {b}" for a, b in v.items())
         print(f"{k:>18}: {v}")
-    if not scene.cameras:
-        from gaussdet.views.generate import GenerateConfig, describe, frame_scene
+    if framing is not None:
+        from gaussdet.views.generate import describe
 
-        gcfg = GenerateConfig()
-        g = scene.gaussians
-        line = describe(frame_scene(g.means, g.opacities, gcfg, g.scales), gcfg)
-        if not args.json:
-            print(f"{'generated views':>18}: {line}")
+        print(f"{'generated views':>18}: {describe(framing, gcfg)}")
         verdict = (f"Gaussians only: 'gaussdet run' generates {gcfg.count} views into OUT/views/ ('gaussdet views "
                    f"SCENE --out V' makes them alone; or give --cameras FILE)")
     elif warnings:
@@ -171,34 +169,28 @@ def cmd_views(args) -> int:
     return 0
 
 
-def _view_size(v: str) -> int:
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of pixels, got '{v}'") from None
-    if not 16 <= n <= 8192:
-        raise argparse.ArgumentTypeError(f"image sides must be in 16..8192 pixels, got {n}")
-    return n
+def _bounded(convert, expected: str, ok, bound: str):
+    """An argparse type: ``convert(v)`` where ``ok`` holds, else one usage line
+    (``bound`` formatted with the value as given, ``v``, and as read, ``x``)."""
+
+    def parse(v: str):
+        try:
+            x = convert(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got '{v}'") from None
+        if not ok(x):
+            raise argparse.ArgumentTypeError(bound.format(v=v, x=x))
+        return x
+
+    return parse
 
 
-def _fov(v: str) -> float:
-    try:
-        f = float(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected degrees, got '{v}'") from None
-    if not 10.0 <= f <= 150.0:
-        raise argparse.ArgumentTypeError(f"the field of view must be in 10..150 degrees, got {v}")
-    return f
-
-
-def _count(v: str) -> int:
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of views, got '{v}'") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"the number of views must be >= 1, got {n}")
-    return n
+_view_size = _bounded(int, "a number of pixels", lambda n: 16 <= n <= 8192,
+                      "image sides must be in 16..8192 pixels, got {x}")
+_fov = _bounded(float, "degrees", lambda f: 10.0 <= f <= 150.0, "the field of view must be in 10..150 degrees, got {v}")
+_count = _bounded(int, "a number of views", lambda n: n >= 1, "the number of views must be >= 1, got {x}")
+_model_count = _bounded(int, "a number of views or 'all'", lambda n: n >= 1,
+                        "the number of model views must be >= 1, got {x}")
 
 
 def _generate_opts(p, size_flag: str) -> None:
@@ -475,15 +467,7 @@ def run_config(args) -> RunConfig:
 
 def _model_views(v: str) -> int | None:
     """``--model-views``: a count >= 1, or ``all``."""
-    if v.strip().lower() == "all":
-        return None
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of views or 'all', got '{v}'") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"the number of model views must be >= 1, got {n}")
-    return n
+    return None if v.strip().lower() == "all" else _model_count(v)
 
 
 def cmd_run(args) -> int:

@@ -31,7 +31,6 @@ The folder is then a scene folder like any capture (``gaussdet run V --ply SPLAT
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -125,13 +124,17 @@ class Framing:
 
 @dataclass
 class GeneratedViews:
-    """What :func:`generate_views` made: the kept ``cameras`` (sorted by name), the
-    views stage's ``selection`` over the candidates, the ``framing``, the ``folder``."""
+    """What :func:`generate_views` made: the kept ``cameras`` (in candidate order), the
+    views stage's ``selection`` over the candidates (its ``generated`` record holds the
+    framing and each candidate's family), the ``folder``."""
 
     cameras: list[Camera]
     selection: ViewSelection
-    framing: dict
     folder: Path | None = None
+
+    @property
+    def framing(self) -> dict:
+        return self.selection.generated["framing"]
 
 
 def frame_scene(means: np.ndarray, opacities: np.ndarray, config: GenerateConfig = GenerateConfig(),
@@ -328,7 +331,7 @@ def generate_views(gaussians: GaussianModel | SceneTensors, config: GenerateConf
                      "kept_families": {f: sum(1 for n in sel.model_views if fam[n] == f)
                                        for f in ("outside-in", "inside-out")},
                      "config": asdict(config)}
-    out = GeneratedViews(kept, sel, sel.generated["framing"])
+    out = GeneratedViews(kept, sel)
     if folder is not None:
         folder = Path(folder)
         render_images(st, kept, folder / "images", progress=progress,
@@ -372,14 +375,6 @@ def _digest(cameras: list[Camera], st: SceneTensors) -> str:
     for t in (st.means, st.scales, st.quats, st.opacities, st.sh):
         h.update(np.ascontiguousarray(t.detach().cpu().numpy()).tobytes())
     return h.hexdigest()[:20]
-
-
-def read_generated(folder: str | os.PathLike) -> dict | None:
-    """The ``generated`` record of ``folder/views.json`` (None when absent or foreign)."""
-    try:
-        return json.loads((Path(folder) / "views.json").read_text()).get("generated")
-    except (OSError, ValueError, AttributeError):
-        return None
 
 
 def describe(framing: Framing, config: GenerateConfig) -> str:

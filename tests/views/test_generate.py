@@ -29,9 +29,8 @@ def donut():
 
 def _points(means, opacity=0.9) -> GaussianModel:
     n = len(means)
-    extra = GaussianModel.from_activated(np.asarray(means, np.float64), np.full((n, 3), 0.004),
-                                         np.tile([1.0, 0, 0, 0], (n, 1)), np.full(n, opacity), rgb=np.full((n, 3), 0.5))
-    return extra
+    return GaussianModel.from_activated(np.asarray(means, np.float64), np.full((n, 3), 0.004),
+                                        np.tile([1.0, 0, 0, 0], (n, 1)), np.full(n, opacity), rgb=np.full((n, 3), 0.5))
 
 
 def _concat(a: GaussianModel, b: GaussianModel) -> GaussianModel:
