@@ -274,8 +274,8 @@ class Pipeline:
         key = digest([self._key("gaussians"), asdict(gcfg)])
         st = self.store.stage("generated views", folder / "views.json", {"key": key})
         t = time.perf_counter()
-        if st.done():
-            cams = sorted(load_cameras(folder / "cameras.json"), key=lambda c: c.name)
+        cams = self.store.load_generated_cameras() if st.done() else None
+        if cams is not None:
             render_images(self.scene_tensors, cams, folder / "images", progress=self.progress, key=key)  # if interrupted
         else:
             self.msg.info(f"no cameras: generating {gcfg.count} views from the Gaussians into {folder} "

@@ -47,6 +47,7 @@ import numpy as np
 from gaussdet.config import RunConfig
 from gaussdet.errors import READ_ERRORS, GaussDetError
 from gaussdet.grouping.groups import Groups, load_groups, save_groups
+from gaussdet.io.cameras import Camera, load_cameras
 from gaussdet.io.detections import Detections, read_coco, write_coco
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.io.splats import FORMATS, write_gaussians
@@ -281,6 +282,15 @@ class RunStore:
         """The per-image detection cache; images made here (generated or rendered views)
         get one of their own per content key, since their names do not change with it."""
         return self.detection_cache if views_key is None else self.detection_cache / f"views-{views_key[:16]}"
+
+    def load_generated_cameras(self) -> list[Camera] | None:
+        """OUT/views/cameras.json, sorted by name (None, reported, when damaged)."""
+        p = self.generated_views_dir / "cameras.json"
+        try:
+            return sorted(load_cameras(p), key=lambda c: c.name)
+        except GaussDetError as e:
+            self._damaged(p, e)
+            return None
 
     @property
     def generated_views_dir(self) -> Path:

@@ -199,6 +199,22 @@ def test_run_on_a_scene_without_cameras_and_masks_at_the_original_cameras(bare, 
     assert "generating" not in capsys.readouterr().out
 
 
+def test_damaged_generated_cameras_are_made_again(bare, tmp_path, caplog):
+    from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
+    from gaussdet.pipeline import Pipeline
+
+    caplog.set_level("INFO", logger="gaussdet")
+    gt = bare["gt"]
+    cfg = RunConfig(labels=tuple(gt["object_categories"]), masks=MaskConfig(source="simulated"),
+                    detector=DetectorConfig(name="simulated"), generated_views=GenerateConfig(count=4, size=(64, 48)))
+    first = Pipeline(open_scene(bare["scene"]), cfg, tmp_path / "out", progress=False).scene.cameras
+    (tmp_path / "out" / "views" / "cameras.json").write_text("[{\"img_name\": ")  # a torn write
+    again = Pipeline(open_scene(bare["scene"]), cfg, tmp_path / "out", progress=False).scene.cameras
+    assert "damaged or foreign artifact" in caplog.text and "generating 4 views" in caplog.text
+    assert [c.name for c in again] == [c.name for c in first]
+    assert all(np.allclose(a.viewmat, b.viewmat) for a, b in zip(first, again))
+
+
 def test_simulated_sources_at_any_camera(bare, tmp_path):
     from gaussdet.synth.sources import gt_instance_mask, simulated_detections
 
