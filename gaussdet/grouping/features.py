@@ -19,7 +19,6 @@ import math
 import warnings
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -27,6 +26,7 @@ from tqdm import tqdm
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.render.rasterize import pixel_weights
 from gaussdet.render.view import camera_tensors
+from gaussdet.utils.jit import njit
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 
@@ -86,7 +86,7 @@ class _SegmentNormalize(torch.autograd.Function):
         return torch.from_numpy(gx), None
 
 
-@nb.njit(nogil=True, cache=True, error_model="numpy")
+@njit(nogil=True, error_model="numpy")
 def _segnorm_fwd(x, bounds, y, norms):
     eps = np.float32(1e-12)
     for i in range(x.shape[0]):
@@ -101,7 +101,7 @@ def _segnorm_fwd(x, bounds, y, norms):
                 y[i, d] = x[i, d] * inv
 
 
-@nb.njit(nogil=True, cache=True, error_model="numpy")
+@njit(nogil=True, error_model="numpy")
 def _segnorm_bwd(g, y, norms, bounds, gx):
     """d(x / max(||x||, eps)): (g - y <g, y>) / ||x|| above eps, g / eps below (the clamp)."""
     eps = np.float32(1e-12)
@@ -218,7 +218,7 @@ class _LazyAdam:
         self._update(f, torch.arange(f.shape[0]), None, t)
 
 
-@nb.njit(nogil=True, cache=True)
+@njit(nogil=True)
 def _adam_rows(f, m, v, last, rows, grad, t, has_grad, lr, b1, b2, eps, bc1, sbc2, table, pow1, pow2, horizon):
     """_LazyAdam's update of ``rows`` in place (f, m, v float32 [N, D]; last int64 [N]):
     the skipped zero-gradient steps in closed form, then step t with grad [M, D]."""

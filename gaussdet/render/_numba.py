@@ -48,29 +48,13 @@ image regions even out.
 from __future__ import annotations
 
 import math
-import os
 
 import numba as nb
 import numpy as np
 
-# Where the compiled kernels are cached: $NUMBA_CACHE_DIR when set (numba's own rule), else
-# a user cache folder rather than the package's __pycache__, so a read-only install (a
-# system site-packages, a container image) still compiles once, not on every run. numba
-# picks a function's cache folder when it is decorated, so the setting is held only while
-# this module's kernels are decorated and restored at its end (other numba users unchanged).
-_NUMBA_CACHE_DIR = nb.config.CACHE_DIR
+from gaussdet.utils.jit import kernel_cache_dir, njit
 
-
-def kernel_cache_dir() -> str:
-    """The folder the kernels are cached in (``$NUMBA_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/gaussdet/numba``, default ``~/.cache/gaussdet/numba``)."""
-    if _NUMBA_CACHE_DIR:
-        return _NUMBA_CACHE_DIR
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "gaussdet", "numba")
-
-
-nb.config.CACHE_DIR = kernel_cache_dir()
+__all__ = ["kernel_cache_dir"]  # where the kernels are cached (the compile notice names it)
 
 ALPHA_MIN = 1.0 / 255.0
 T_MIN = 1e-4
@@ -86,7 +70,7 @@ GX, GY, CA, CB, CC, OP, EXX, EXY, EXP_MA, EXP_MB, EXP_PB, EXP_MC, LIM = range(13
 REC = 13
 
 
-@nb.njit(parallel=True, cache=True)
+@njit(parallel=True)
 def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, prj, tiles):
     """means [N, 3], quats [N, 4] wxyz, scales [N, 3], opacities [N]: any float dtype;
     viewmat [4, 4], K [3, 3] float64; prj [N, REC] float64 and tiles [N, 4] int32 are
@@ -181,7 +165,7 @@ def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, n
     return prj, depths, radii, tiles, ok
 
 
-@nb.njit(parallel=True, cache=True)
+@njit(parallel=True)
 def records(prj, tiles, order, feats, depths, with_depth, rec, rtiles):
     """One record per visible Gaussian, in depth order (a tile then reads them nearly in
     sequence): rec [V, REC + D (+ 1)] and their tile ranges [V, 4], record k for Gaussian
@@ -222,7 +206,7 @@ def depth_order(depths: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return order
 
 
-@nb.njit(cache=True)
+@njit()
 def _fix_runs(order, hi, depths):
     """Insertion-sort each run of equal float32 depth by (float64 depth, index)."""
     n = order.shape[0]
@@ -242,7 +226,7 @@ def _fix_runs(order, hi, depths):
         i = j
 
 
-@nb.njit(parallel=True, cache=True)
+@njit(parallel=True)
 def bin_tiles(rtiles, tw, n_tiles, nchunks, ids):
     """rtiles: [V, 4] tile ranges (end exclusive) of the records, in depth order.
     Returns start [n_tiles + 1] int64 and fills ids [M] int32: tile t holds the records
@@ -278,7 +262,7 @@ def bin_tiles(rtiles, tw, n_tiles, nchunks, ids):
     return start
 
 
-@nb.njit(cache=True, inline="always")
+@njit(inline="always")
 def _box(gx, gy, ex, ey, x_lo, x_hi, y_lo, y_hi):
     """The tile's pixels (end exclusive) whose centres lie in the Gaussian's opacity-aware
     box: outside it sigma > log(255 o), so alpha < 1/255. The box is the ellipse's bounding
@@ -290,7 +274,7 @@ def _box(gx, gy, ex, ey, x_lo, x_hi, y_lo, y_hi):
     return px0, px1, py0, py1
 
 
-@nb.njit(cache=True, inline="always")
+@njit(inline="always")
 def _exp_neg(s):
     """exp(-s) for 0 <= s <= 8 (sigma is used only up to log(255) = 5.54), branch-free so
     row loops vectorise: (exp(-s/16))^16 with a degree-10 Taylor polynomial on [0, 0.5];
@@ -304,7 +288,7 @@ def _exp_neg(s):
     return p * p
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@njit(inline="always", fastmath=True)
 def _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb):
     """The factors of exp(-sigma) of Gaussian g over the tile rows [r0, r1) (module
     docstring), origin at the tile pixel (h, h), h = (ts - 1) // 2. Fills
@@ -361,7 +345,7 @@ def _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb):
     return True, o * math.exp(Ea), math.exp(Da)
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@njit(inline="always", fastmath=True)
 def _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max):
     """alpha of Gaussian g over the ts pixels of tile row r (0 where skipped). Advances the
     factors to the next row; returns the next (R, P)."""
@@ -384,7 +368,7 @@ def _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max):
     return R, P
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@njit(inline="always", fastmath=True)
 def _skip_row(fast, rec, g, ts, L, Cb, R, P):
     """Advance the factors past a row without evaluating it."""
     if fast:
@@ -394,13 +378,13 @@ def _skip_row(fast, rec, g, ts, L, Cb, R, P):
     return R, P
 
 
-@nb.njit(cache=True, inline="always")
+@njit(inline="always")
 def _tile(t, tw, ts, width, height):
     x_lo, y_lo = (t % tw) * ts, (t // tw) * ts
     return x_lo, y_lo, min(x_lo + ts, width), min(y_lo + ts, height)
 
 
-@nb.njit(cache=True, inline="always")
+@njit(inline="always")
 def _tile_start(ts, x_lo, x_hi, y_lo, y_hi):
     """A tile's transmittance [ts, ts] (< 0: finished, |T| final; padding starts finished),
     its unfinished pixels per row and in all."""
@@ -413,7 +397,7 @@ def _tile_start(ts, x_lo, x_hi, y_lo, y_hi):
     return T, rowleft, (y_hi - y_lo) * (x_hi - x_lo)
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@njit(inline="always", fastmath=True)
 def _blend_row(Trow, al, wrow, bestv, uts):
     """Composite one row of alphas front to back into the row's transmittance: wrow gets
     the weights, bestv their running max per lane. Returns (sum of the weights, pixels
@@ -434,7 +418,7 @@ def _blend_row(Trow, al, wrow, bestv, uts):
     return tr, kr
 
 
-@nb.njit(cache=True, inline="always")
+@njit(inline="always")
 def _best(bestv, ts):
     best = 0.0
     for q in range(ts):
@@ -442,7 +426,7 @@ def _best(bestv, ts):
     return best
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, fastmath=True)
 def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthreads, background, colors, alphas,
               wmax, pair_sum):
     """Plain compositing of the features rec[:, REC:REC + D] (D may be 0) into the given
@@ -534,7 +518,7 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
 
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, fastmath=True)
 def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alpha_max, t_stop, nthreads, wmax,
              pair_sum):
     """Isolated-groups weights. group: [V] int32 in [0, n_groups), by record; wmax and
@@ -621,7 +605,7 @@ def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alph
             slot[tid, members[j]] = -1
 
 
-@nb.njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, fastmath=True)
 def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, offsets, out_pix, out_rec, out_w):
     """The blending weights w >= min_w (and > 0) as (pixel y * W + x, record, w) triplets.
     Called twice: with empty outputs it returns each tile's count [n_tiles]; then with
@@ -674,7 +658,7 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
     return counts
 
 
-@nb.njit(parallel=True, cache=True)
+@njit(parallel=True)
 def per_gaussian(order, wmax, ids, pair_sum, out_max, out_sum):
     """Per-record max weight (over the threads' buffers) and summed weight (pairs added in
     tile order) into the per-Gaussian outputs [N] (zero where not visible)."""
@@ -687,7 +671,7 @@ def per_gaussian(order, wmax, ids, pair_sum, out_max, out_sum):
         out_sum[order[k]] = sums[k]
 
 
-@nb.njit(cache=True)
+@njit()
 def sum_pairs(ids, pair_sum, n):
     """[N] per-Gaussian sums of the pairs' weights, in tile order whatever the threads."""
     out = np.zeros(n, np.float64)
@@ -700,5 +684,3 @@ def tile_order(n_tiles: int) -> np.ndarray:
     """A fixed shuffled visiting order of the tiles (balances the threads)."""
     return np.random.default_rng(0).permutation(n_tiles).astype(np.int64)
 
-
-nb.config.CACHE_DIR = _NUMBA_CACHE_DIR  # see the top of the module

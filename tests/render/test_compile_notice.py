@@ -49,14 +49,15 @@ def test_notice_once_on_a_fresh_cache_and_never_on_a_warm_one(tmp_path):
 def test_kernels_are_cached_in_the_user_cache_folder(tmp_path):
     """Without $NUMBA_CACHE_DIR: $XDG_CACHE_HOME/gaussdet/numba, whatever the package
     folder's permissions; other numba users keep numba's own setting."""
-    code = ("import numba; from gaussdet.render import _numba; "
+    code = ("import numba; from gaussdet.render import _numba; from gaussdet.grouping import features; "
             "print(_numba.kernel_cache_dir()); print(_numba.project._cache._cache_path); "
-            "print(repr(numba.config.CACHE_DIR))")
+            "print(features._adam_rows._cache._cache_path); print(repr(numba.config.CACHE_DIR))")
     p = _run({"XDG_CACHE_HOME": str(tmp_path)}, code)
     assert p.returncode == 0, p.stderr[-3000:]
-    cache_dir, project_path, restored = p.stdout.splitlines()
+    cache_dir, project_path, training_path, restored = p.stdout.splitlines()
     assert cache_dir == str(tmp_path / "gaussdet" / "numba")
     assert project_path.startswith(cache_dir)
+    assert training_path.startswith(cache_dir)  # every kernel of the package, the training's too
     assert restored == "''"
     p = _run({"NUMBA_CACHE_DIR": str(tmp_path / "mine")}, code)
     assert p.stdout.splitlines()[0] == str(tmp_path / "mine")
