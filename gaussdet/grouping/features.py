@@ -26,7 +26,7 @@ from tqdm import tqdm
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.render.rasterize import pixel_weights
 from gaussdet.render.view import camera_tensors
-from gaussdet.utils.jit import njit
+from gaussdet.utils.jit import njit, row_blocks, run_blocks
 
 warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
 
@@ -72,7 +72,8 @@ class _SegmentNormalize(torch.autograd.Function):
         x = f.detach().contiguous().numpy()
         y = np.empty_like(x)
         norms = np.empty((x.shape[0], len(bounds) - 1), np.float32)
-        _segnorm_fwd(x, np.asarray(bounds, np.int64), y, norms)
+        b = np.asarray(bounds, np.int64)
+        run_blocks(_segnorm_fwd, [(x[i:j], b, y[i:j], norms[i:j]) for i, j in _blocks(len(x))], _threads())
         yt = torch.from_numpy(y)
         ctx.save_for_backward(yt, torch.from_numpy(norms))
         ctx.bounds = bounds
@@ -82,12 +83,14 @@ class _SegmentNormalize(torch.autograd.Function):
     def backward(ctx, g):
         y, norms = ctx.saved_tensors
         gx = np.empty_like(y.numpy())
-        _segnorm_bwd(g.contiguous().numpy(), y.numpy(), norms.numpy(), np.asarray(ctx.bounds, np.int64), gx)
+        g, y, norms, b = g.contiguous().numpy(), y.numpy(), norms.numpy(), np.asarray(ctx.bounds, np.int64)
+        run_blocks(_segnorm_bwd, [(g[i:j], y[i:j], norms[i:j], b, gx[i:j]) for i, j in _blocks(len(g))], _threads())
         return torch.from_numpy(gx), None
 
 
 @njit(nogil=True, error_model="numpy")
 def _segnorm_fwd(x, bounds, y, norms):
+    """y = x / max(||x||, eps) per segment [bounds[s], bounds[s+1]) of each row; norms: ||x||."""
     eps = np.float32(1e-12)
     for i in range(x.shape[0]):
         for s in range(bounds.shape[0] - 1):
@@ -115,6 +118,15 @@ def _segnorm_bwd(g, y, norms, bounds, gx):
                     dot += g[i, d] * y[i, d]
             for d in range(bounds[s], bounds[s + 1]):
                 gx[i, d] = (g[i, d] - y[i, d] * dot) * inv
+
+
+def _threads() -> int:
+    return torch.get_num_threads()  # gaussdet.utils.threads.set_threads sets torch's and numba's
+
+
+def _blocks(n: int) -> list[tuple[int, int]]:
+    """Row blocks of the per-row kernels: one a thread (each row's bits do not depend on it)."""
+    return row_blocks(n, _threads())
 
 
 def level_feature(f: torch.Tensor, level: str, single_level: bool) -> torch.Tensor:
@@ -206,8 +218,12 @@ class _LazyAdam:
         ``grad``) step t itself, in one compiled pass over the rows."""
         g = np.zeros((0, f.shape[1]), np.float32) if grad is None else grad.detach().numpy()
         bc1, bc2 = 1 - self.b1 ** t, 1 - self.b2 ** t
-        _adam_rows(f.numpy(), self.m, self.v, self.last, rows.numpy(), g, t, grad is not None, self.lr, self.b1,
-                   self.b2, self.eps, bc1, np.sqrt(bc2), self.table, self.pow1, self.pow2, self.HORIZON)
+        fn, r, has = f.numpy(), rows.numpy(), grad is not None
+        rest = (t, has, self.lr, self.b1, self.b2, self.eps, bc1, np.sqrt(bc2), self.table, self.pow1, self.pow2,
+                self.HORIZON)
+        # rows are distinct: blocks of them update disjoint rows of f, m, v and last
+        run_blocks(_adam_rows, [(fn, self.m, self.v, self.last, r[i:j], g[i:j] if has else g) + rest
+                                for i, j in _blocks(len(r))], _threads())
 
     def step(self, f: torch.Tensor, rows: torch.Tensor, grad: torch.Tensor, t: int) -> None:
         """Step t (1-based) with ``grad`` [M, D] for ``rows`` [M] (distinct) of ``f``, in place."""

@@ -6,11 +6,17 @@ compile notice names, and a read-only install (a system site-packages, a contain
 image) compiles once, not on every run. numba picks a function's cache folder when it is
 decorated, so :func:`njit` sets it only while it decorates (other numba users keep
 their setting).
+
+:func:`run_blocks` runs a ``nogil`` kernel on blocks of rows from a few threads: the
+training's per-row kernels, where ``parallel=True`` would cost seconds of compile for a
+loop that needs no more than a split.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
+import threading
 
 import numba as nb
 
@@ -38,3 +44,40 @@ def njit(**options):
             nb.config.CACHE_DIR = before
 
     return decorate
+
+
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
+_POOL_PID = -1
+_POOL_LOCK = threading.Lock()
+
+
+def row_blocks(n: int, threads: int, min_rows: int = 16384) -> list[tuple[int, int]]:
+    """[0, n) cut into at most ``threads`` contiguous blocks of at least ``min_rows``
+    rows (one block when n is small: a thread costs more than it saves there)."""
+    k = max(1, min(threads, n // max(min_rows, 1)))
+    cuts = [n * i // k for i in range(k + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def run_blocks(kernel, blocks: list[tuple], threads: int) -> None:
+    """``kernel(*args)`` for each ``args`` of ``blocks`` at once, on a pool of ``threads``
+    threads (the kernels are ``nogil``: they run in parallel). Each call writes only its
+    own rows, so the result is the same whatever the threads."""
+    if len(blocks) <= 1 or threads <= 1:
+        for args in blocks:
+            kernel(*args)
+        return
+    pool = _pool(threads)
+    for f in [pool.submit(kernel, *args) for args in blocks]:
+        f.result()
+
+
+def _pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
+    """One pool a process, grown to the largest count asked for; made anew in a forked
+    child (the parent's threads do not exist there)."""
+    global _POOL, _POOL_PID
+    with _POOL_LOCK:
+        if _POOL is None or _POOL_PID != os.getpid() or _POOL._max_workers < threads:
+            _POOL = concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="gaussdet-kernel")
+            _POOL_PID = os.getpid()
+        return _POOL

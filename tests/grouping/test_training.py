@@ -113,3 +113,34 @@ def test_training_gives_the_same_bits_twice():
     runs = [train_instance_features(range(n), weights, targets, ["s", "m", "l"], FeatureConfig(iterations=12),
                                     progress=False)[0] for _ in range(2)]
     assert torch.equal(runs[0], runs[1])
+
+
+def test_row_kernels_on_threads_give_the_bits_of_one_block(monkeypatch):
+    """Adam's rows and the segment normalisation run on blocks of rows from several
+    threads at LeRF scale; a row's bits must not depend on the blocks or the threads."""
+    from gaussdet.grouping import features
+    from gaussdet.grouping.features import FeatureConfig, ViewWeights, train_instance_features
+    from gaussdet.utils.jit import row_blocks
+
+    assert row_blocks(10, 4) == [(0, 10)]  # small: one block
+    assert row_blocks(100_000, 4, min_rows=30_000) == [(0, 33333), (33333, 66666), (66666, 100000)]
+    rng = np.random.default_rng(5)
+    n, hw, nnz = 3000, 4000, 30000
+    weights, targets = [], []
+    for _ in range(3):
+        W = torch.sparse_coo_tensor(np.stack([rng.integers(0, hw, nnz), rng.integers(0, n, nnz)]),
+                                    rng.uniform(0.01, 0.5, nnz), (hw, n), check_invariants=False).float()
+        weights.append(ViewWeights(W))
+        targets.append({lv: rng.integers(-1, k, hw) for lv, k in (("s", 20), ("m", 8), ("l", 4))})
+
+    def train():
+        return train_instance_features(range(n), weights, targets, ["s", "m", "l"], FeatureConfig(iterations=10),
+                                       progress=False)[0]
+
+    one = train()
+    calls = []
+    blocks = lambda m: calls.append(m) or row_blocks(m, 4, min_rows=97)  # noqa: E731
+    monkeypatch.setattr(features, "_blocks", blocks)
+    monkeypatch.setattr(features, "_threads", lambda: 4)
+    assert torch.equal(train(), one)
+    assert calls and max(calls) >= 4 * 97  # the threaded path ran, on several blocks
