@@ -293,8 +293,8 @@ def _use_numba(backend: str, means: Tensor) -> bool:
 
 # What each kernel takes to compile on first use (seconds, the 2-core development machine:
 # benchmarks/results/compile.json); the inputs of the one-line notice below.
-_COMPILE_S = {"project": 7.4, "_fix_runs": 0.4, "records": 1.6, "bin_tiles": 4.9, "composite": 22.8,
-              "per_gaussian": 1.7, "sum_pairs": 0.4, "isolated": 16.6, "pixel_pairs": 14.5}
+_COMPILE_S = {"project": 6.1, "_fix_runs": 0.3, "records": 1.2, "bin_tiles": 3.4, "composite": 17.0,
+              "per_gaussian": 1.0, "sum_pairs": 0.3, "isolated": 11.8, "pixel_pairs": 11.1}
 _PREPARE = ("project", "_fix_runs", "records", "bin_tiles")
 _KERNEL_SETS = {
     "render": (_PREPARE + ("composite", "per_gaussian", "sum_pairs"), "the CPU renderer"),
