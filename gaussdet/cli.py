@@ -188,6 +188,7 @@ def _bounded(convert, expected: str, ok, bound: str):
 _view_size = _bounded(int, "a number of pixels", lambda n: 16 <= n <= 8192,
                       "image sides must be in 16..8192 pixels, got {x}")
 _fov = _bounded(float, "degrees", lambda f: 10.0 <= f <= 150.0, "the field of view must be in 10..150 degrees, got {v}")
+_share = _bounded(float, "a share from 0 to 1", lambda f: 0.0 <= f <= 1.0, "the share must be in 0..1, got {v}")
 _count = _bounded(int, "a number of views", lambda n: n >= 1, "the number of views must be >= 1, got {x}")
 _model_count = _bounded(int, "a number of views or 'all'", lambda n: n >= 1,
                         "the number of model views must be >= 1, got {x}")
@@ -456,6 +457,8 @@ def run_config(args) -> RunConfig:
         v = replace(v, occlusion_aware=args.significance == "occlusion-aware")
     if args.repair is not None:
         v = replace(v, repair=RepairConfig() if args.repair else None)
+    if args.repair_coherence is not None and v.repair is not None:
+        v = replace(v, repair=replace(v.repair, min_coherence=args.repair_coherence))
     if args.assign == "bbox":
         v = replace(v, repair=None)  # the bbox baseline assigns whole groups
     if args.referring_prior is not None:
@@ -668,6 +671,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
                         "default: occlusion-aware (isolated with --paper)")
     p.add_argument("--repair", action=argparse.BooleanOptionalAction, default=None,
                    help="split groups whose Gaussians' label votes disagree (default: on; off with --paper)")
+    p.add_argument("--repair-coherence", type=_share,
+                   help="group repair keeps a split part only when this share of its Gaussians have most of their 8 "
+                        "nearest voting neighbours on its label (default: 0.6; 0: split on votes alone)")
     p.add_argument("--referring-prior", choices=["gate", "soft", "off"],
                    help="a sentence's groups must score for its head category (default: gate; off with --paper)")
     p.add_argument("--view-neighbors", type=int,

@@ -208,6 +208,9 @@ class RunConfig:
             raise GaussDetError(f"not a GaussDet run configuration ({type(e).__name__})", path) from None
         if isinstance(d, dict):
             d = {k: v for k, v in d.items() if k != REPORT_KEY}
+            rep = d.get("vasd", {}).get("repair") if isinstance(d.get("vasd"), dict) else None
+            if isinstance(rep, dict):  # written before repair's guards: keep what it ran (no guard)
+                d["vasd"]["repair"] = {"min_share": 0.0, "min_coherence": 0.0, **rep}
             if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
                 if isinstance(d.get("vasd"), dict):
                     d["vasd"] = {"repair": None, **d["vasd"]}

@@ -154,3 +154,21 @@ def test_a_run_json_from_before_the_presets_keeps_what_it_ran(tmp_path):
     (tmp_path / "run.json").write_text(json.dumps(d))
     c = RunConfig.load(tmp_path / "run.json")
     assert c.vasd.repair is None and c.query.referring_prior == "off" and c.query.view_neighbors == 0
+
+
+def test_repair_coherence_flag_and_a_run_json_from_before_the_guard(tmp_path):
+    """#26: the coherence guard is on by default, set or turned off with one flag, and a
+    run.json written before it keeps the repair it ran (no guard)."""
+    import json
+
+    from gaussdet.cli import build_parser, run_config
+    from gaussdet.config import RunConfig
+
+    base = ["run", "scene", "--out", "o", "--labels", "a;b"]
+    assert run_config(build_parser().parse_args(base)).vasd.repair.min_coherence == 0.6
+    assert run_config(build_parser().parse_args([*base, "--repair-coherence", "0"])).vasd.repair.min_coherence == 0.0
+    assert run_config(build_parser().parse_args([*base, "--no-repair", "--repair-coherence", "0.3"])).vasd.repair is None
+    d = RunConfig(labels=("a",)).to_dict()
+    del d["vasd"]["repair"]["min_coherence"], d["vasd"]["repair"]["min_share"]
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    assert RunConfig.load(tmp_path / "run.json").vasd.repair.min_coherence == 0.0

@@ -25,16 +25,29 @@ from gaussdet.labelmap import build_label_map
 @dataclass(frozen=True)
 class RepairConfig:
     """min_fraction: a part holds at least this share of its group's voting Gaussians;
-    min_size: and at least this many Gaussians."""
+    min_size: and at least this many Gaussians.
+
+    Two guards against splitting on detector noise (#26; 0 turns one off):
+    min_coherence (on, 0.6): a part other than the largest is kept only when at least this
+    share of its Gaussians have most of their 8 nearest voting neighbours in the group on
+    the same label (two merged objects are two solid regions; votes bent by noise are
+    scattered);
+    min_share (off): a voting Gaussian counts for a part only when its dominant label holds
+    at least this share of its own votes (a Gaussian torn between labels is not evidence)."""
 
     min_fraction: float = 0.2
     min_size: int = 20
+    min_share: float = 0.0
+    min_coherence: float = 0.6
 
     def __post_init__(self):
         if not 0 < self.min_fraction <= 0.5:
             raise ConfigError(f"repair min_fraction must be in (0, 0.5], got {self.min_fraction}")
         if self.min_size < 1:
             raise ConfigError(f"repair min_size must be >= 1, got {self.min_size}")
+        for name in ("min_share", "min_coherence"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"repair {name} must be in [0, 1], got {getattr(self, name)}")
 
 
 def gaussian_votes(stats, det: Detections) -> np.ndarray:
@@ -77,12 +90,22 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
     nv = int(voting.sum())
     if nv == 0:
         return np.zeros(m, np.int64)
-    dom = h[voting].argmax(1)
-    counts = np.bincount(dom, minlength=h.shape[1])
+    hv = h[voting]
+    dom = hv.argmax(1)
+    counted = np.ones(nv, bool)
+    if cfg.min_share > 0:
+        counted = hv.max(1) >= cfg.min_share * hv.sum(1)
+    counts = np.bincount(dom[counted], minlength=h.shape[1])
     kept = np.nonzero(counts >= max(cfg.min_size, cfg.min_fraction * nv))[0]
     if len(kept) <= 1:
         return np.zeros(m, np.int64)
     kept = kept[np.argsort(-counts[kept], kind="stable")]  # the largest part keeps index 0
+    if cfg.min_coherence > 0:
+        coh = _coherence(x[voting][counted], dom[counted])
+        kept = np.array([lab for i, lab in enumerate(kept) if i == 0 or coh.get(int(lab), 0.0) >= cfg.min_coherence],
+                        np.int64)
+        if len(kept) <= 1:
+            return np.zeros(m, np.int64)
     hk = h[:, kept]
     decided = hk.sum(1) > 0
     part = np.full(m, -1, np.int64)
@@ -91,6 +114,16 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
         _, nn = cKDTree(x[decided]).query(x[~decided])
         part[~decided] = part[decided][nn]
     return part
+
+
+def _coherence(x: np.ndarray, lab: np.ndarray, k: int = 8) -> dict[int, float]:
+    """label -> share of its Gaussians whose k nearest neighbours (among x) mostly share it."""
+    kk = min(k + 1, len(x))
+    if kk < 2:
+        return {int(v): 1.0 for v in np.unique(lab)}
+    _, nn = cKDTree(x).query(x, kk)
+    same = (lab[nn[:, 1:]] == lab[:, None]).mean(1) > 0.5
+    return {int(v): float(same[lab == v].mean()) for v in np.unique(lab)}
 
 
 def repaired_stats(stats, new_ids: np.ndarray):

@@ -60,3 +60,31 @@ def test_repair_config_is_checked():
         RepairConfig(min_fraction=0.8)
     with pytest.raises(ConfigError):
         RepairConfig(min_size=0)
+
+
+def test_guards_against_noise_keep_real_merges_and_refuse_scattered_splits():
+    """#26: a merged pair of objects (two solid regions, clear votes) still splits under both
+    guards; one object whose Gaussians' votes are torn or scattered between two labels
+    splits by the plain rule (votes alone) and not under the guard meant for that case."""
+    stats, det, means, n_a, n_b = _merged_scene()
+    votes = gaussian_votes(stats, det)
+    for rc in (RepairConfig(), RepairConfig(min_share=0.6), RepairConfig(min_coherence=0.8)):
+        assert len(np.unique(split_groups(stats.group_ids, votes, means, rc))) == 3
+    rng = np.random.default_rng(1)
+    n = 200
+    x = rng.uniform(0, 1, (n, 3))
+    ids = np.zeros(n, np.int64)
+    torn = np.zeros((n, 3))
+    a = rng.random(n) < 0.6
+    torn[:, 1] = np.where(a, 0.55, 0.45)  # each Gaussian votes about half and half
+    torn[:, 2] = 1 - torn[:, 1]
+    plain = RepairConfig(min_coherence=0.0)
+    assert len(np.unique(split_groups(ids, torn, x, plain))) == 2
+    assert len(np.unique(split_groups(ids, torn, x, RepairConfig(min_share=0.6, min_coherence=0.0)))) == 1
+    scattered = np.zeros((n, 3))
+    scattered[np.arange(n), np.where(a, 1, 2)] = 1.0  # clear votes, but salt and pepper in space
+    assert len(np.unique(split_groups(ids, scattered, x, plain))) == 2
+    assert len(np.unique(split_groups(ids, scattered, x))) == 1  # the default guard (0.6)
+    assert len(np.unique(split_groups(ids, scattered, x, RepairConfig(min_coherence=0.8)))) == 1
+    with pytest.raises(ConfigError):
+        RepairConfig(min_share=1.5)
