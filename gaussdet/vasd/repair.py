@@ -4,8 +4,11 @@ A merged instance group (two touching objects, an object with a piece of the tab
 only be all right or all wrong. Its Gaussians' own votes tell the parts apart: summed
 over the views in which a Gaussian is valid, the label map under its centre votes mostly
 for its own object (or for the background). A group whose voting Gaussians fall into
-several dominant labels, each held by enough of them, is split by label; Gaussians that
-never voted for any kept label join the part of their nearest voting neighbour. The
+several dominant labels, each held by enough of them, is split by label, keeping a part
+beside the largest only when it is spatially solid (:class:`RepairConfig`'s coherence
+guard: detector noise bends votes in scattered patches, two merged objects are two solid
+regions); Gaussians that never voted for any kept label join the part of their nearest
+voting neighbour. The
 parts' view statistics come from the same valid Gaussians, centres and significances
 (no new renders), so their VASD is computed from the same votes.
 """
