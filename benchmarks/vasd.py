@@ -225,7 +225,7 @@ def timing(n_views: int = 8) -> dict:
     from gaussdet.render.rasterize import isolated_group_weights, rasterize
     from gaussdet.render.view import camera_tensors, scene_tensors
     from gaussdet.synth.scene import make_scene
-    from gaussdet.vasd import compute_view_stats
+    from gaussdet.vasd import VASDConfig, compute_view_stats
 
     s = make_scene("medium", 0)
     st = scene_tensors(s.gaussians)
@@ -235,7 +235,8 @@ def timing(n_views: int = 8) -> dict:
     for G in (50, 200):
         gids = kmeans_groups(feats, s.gaussians.means, G, pos_weight=20.0, single_level=True).levels["0"]
         t = time.perf_counter()
-        ours = compute_view_stats(st, cams, gids, "0", progress=False)
+        # the isolated-groups significance (the paper's), which the loops below compute one group at a time
+        ours = compute_view_stats(st, cams, gids, "0", VASDConfig(occlusion_aware=False), progress=False)
         t_ours = time.perf_counter() - t
         # The isolated-groups pass alone, exact vs stopping pixels at the significance threshold.
         gt = torch.as_tensor(gids)

@@ -45,7 +45,7 @@ from gaussdet.store import RunStore, array_digest, digest
 from gaussdet.synth.sources import load_gt, simulated_masks
 from gaussdet.utils.log import Messages
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
-from gaussdet.vasd.stats import ViewStats, compute_view_stats
+from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
 from gaussdet.views import GenerateConfig, ViewSelection, ViewsConfig, choose_views, generate_views, render_images
 
@@ -503,21 +503,28 @@ class Pipeline:
         if self._stats is not None and self._stats[0] is groups:
             return self._stats[1]
         vcfg = self.config.vasd
-        out = {}
+        out, todo = {}, {}
         tag = self._stats_tag()
         for lv, ids in groups.levels.items():
             st = self.store.stage(f"view statistics ({lv})", self.store.views_path(lv, tag),
                                   {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"),
                                    "groups": array_digest(ids), "opacity": vcfg.opacity_threshold,
                                    "sig": vcfg.significance_threshold, "occlusion_aware": vcfg.occlusion_aware})
-            vs = self.store.load_view_stats(lv, tag) if st.done() else None
-            if vs is None:
-                t = time.perf_counter()
-                vs = compute_view_stats(self.scene_tensors, self.model_scene.cameras, ids, lv, vcfg, self.progress)
-                self.store.save_view_stats(lv, tag, vs)
-                self.store.finish(st)
-                self._time("vasd_views", t)
-            out[lv] = vs
+            out[lv] = self.store.load_view_stats(lv, tag) if st.done() else None
+            if out[lv] is None:
+                todo[lv] = st
+        # The levels not made yet: together where a view's render serves them all
+        # (occlusion-aware significance), else one at a time, each saved when done.
+        batches = [list(todo)] if vcfg.occlusion_aware else [[lv] for lv in todo]
+        for batch in batches if todo else []:
+            t = time.perf_counter()
+            made = compute_levels_view_stats(self.scene_tensors, self.model_scene.cameras,
+                                             {lv: groups.levels[lv] for lv in batch}, vcfg, self.progress)
+            for lv in batch:
+                self.store.save_view_stats(lv, tag, made[lv])
+                self.store.finish(todo[lv])
+                out[lv] = made[lv]
+            self._time("vasd_views", t)
         self._stats = (groups, out)
         return out
 

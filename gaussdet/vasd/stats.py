@@ -77,59 +77,95 @@ class ViewStats:
 
 def compute_view_stats(st, cameras, group_ids: np.ndarray, level: str, cfg: VASDConfig = VASDConfig(),
                        progress: bool = True) -> ViewStats:
-    """One isolated-groups render per view (never one per group), then the filters.
+    """One level's view statistics: :func:`compute_levels_view_stats` for one level."""
+    return compute_levels_view_stats(st, cameras, {level: group_ids}, cfg, progress)[level]
+
+
+def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: VASDConfig = VASDConfig(),
+                              progress: bool = True) -> dict[str, ViewStats]:
+    """Every level's view statistics from one render per view (never one per group).
+
+    With occlusion-aware significance (the default) a view's significance is the
+    full-scene render's and does not depend on the groups, so one render serves every
+    level; isolated-groups significance (the paper's) takes one pass per view and level.
 
     Args:
         st: SceneTensors of the scene; cameras: the views with label maps.
-        group_ids: [N] int group per Gaussian (-1 = none; such Gaussians never vote).
+        levels: level name -> [N] int group per Gaussian (-1 = none; such Gaussians
+            never vote).
+    Returns:
+        level name -> :class:`ViewStats`.
     """
-
     n = len(st)
-    gids = np.asarray(group_ids)
-    if gids.shape != (n,):
-        raise GaussDetError(f"group ids cover {len(gids)} Gaussians but the scene has {n}")
-    G = int(gids.max()) + 1 if (gids >= 0).any() else 0
-    if G == 0:
-        raise GaussDetError(f"level '{level}' has no instance groups")
-    gt = torch.as_tensor(gids, device=st.means.device)
-    sizes_g = np.bincount(gids[gids >= 0], minlength=G).astype(np.float64)
     opaque = st.opacities.cpu().numpy() > cfg.opacity_threshold
-    out = ViewStats(level, [c.name for c in cameras], [(c.width, c.height) for c in cameras], gids,
-                    [], [], [], [], np.zeros((len(cameras), G), np.float32),
-                    np.full((len(cameras), G, 4), np.nan, np.float32),
-                    meta={"opacity_threshold": cfg.opacity_threshold,
-                          "significance_threshold": cfg.significance_threshold,
-                          "occlusion_aware": cfg.occlusion_aware})
-    for v, cam in enumerate(tqdm(cameras, desc=f"VASD: views (level {level})", unit="view", disable=not progress)):
+    outs, gts, sizes, voters = {}, {}, {}, {}
+    for level, group_ids in levels.items():
+        gids = np.asarray(group_ids)
+        if gids.shape != (n,):
+            raise GaussDetError(f"group ids cover {len(gids)} Gaussians but the scene has {n}")
+        G = int(gids.max()) + 1 if (gids >= 0).any() else 0
+        if G == 0:
+            raise GaussDetError(f"level '{level}' has no instance groups")
+        gts[level] = torch.as_tensor(gids, device=st.means.device)
+        voters[level] = opaque & (gids >= 0)
+        sizes[level] = np.maximum(np.bincount(gids[gids >= 0], minlength=G), 1).astype(np.float64)
+        outs[level] = ViewStats(level, [c.name for c in cameras], [(c.width, c.height) for c in cameras], gids,
+                                [], [], [], [], np.zeros((len(cameras), G), np.float32),
+                                np.full((len(cameras), G, 4), np.nan, np.float32),
+                                meta={"opacity_threshold": cfg.opacity_threshold,
+                                      "significance_threshold": cfg.significance_threshold,
+                                      "occlusion_aware": cfg.occlusion_aware})
+    names = ", ".join(outs)
+    for v, cam in enumerate(tqdm(cameras, desc=f"VASD: views (level{'s' * (len(outs) > 1)} {names})", unit="view",
+                                 disable=not progress)):
         vm, K = camera_tensors(cam, st.means.dtype, st.means.device)
-        if cfg.occlusion_aware:
-            r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
-        else:
-            # Only significances above the threshold are used, so pixels may stop there.
-            r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gt, vm, K, cam.width, cam.height,
-                                       min_weight=cfg.significance_threshold)
-        sig_all, m2, radii = r.max_weight.cpu().numpy(), r.means2d.cpu().numpy(), r.radii.cpu().numpy()
-        inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
-        valid = opaque & (sig_all > cfg.significance_threshold) & inside & (radii > 0).all(1) & (gids >= 0)
-        idx = np.nonzero(valid)[0].astype(np.int32)
-        out.gid.append(idx)
-        out.px.append(np.floor(m2[idx, 0]).astype(np.int32))
-        out.py.append(np.floor(m2[idx, 1]).astype(np.int32))
-        out.sig.append(sig_all[idx].astype(np.float32))
-        gv = gids[idx]
-        out.visibility[v] = np.bincount(gv, minlength=G) / np.maximum(sizes_g, 1)
-        if len(idx):
-            ext = radii[idx]
-            x1, y1 = m2[idx, 0] - ext[:, 0], m2[idx, 1] - ext[:, 1]
-            x2, y2 = m2[idx, 0] + ext[:, 0], m2[idx, 1] + ext[:, 1]
-            bx = out.boxes[v]
-            for arr, col, fn in ((x1, 0, np.fmin), (y1, 1, np.fmin), (x2, 2, np.fmax), (y2, 3, np.fmax)):
-                tmp = np.full(G, np.nan)
-                fn.at(tmp, gv, arr)
-                bx[:, col] = tmp
-            bx[:, [0, 2]] = np.clip(bx[:, [0, 2]], 0, cam.width)
-            bx[:, [1, 3]] = np.clip(bx[:, [1, 3]], 0, cam.height)
-    return out
+        # Only significances above the threshold are used, so pixels may stop there.
+        r = _scene_significance(st, vm, K, cam, cfg.significance_threshold) if cfg.occlusion_aware else None
+        for level, out in outs.items():
+            if not cfg.occlusion_aware:
+                r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gts[level], vm, K, cam.width,
+                                           cam.height, min_weight=cfg.significance_threshold)
+            _add_view(out, v, cam, r, voters[level], sizes[level], cfg.significance_threshold)
+    return outs
+
+
+def _scene_significance(st, vm, K, cam, threshold: float):
+    """The full-scene render's per-Gaussian max weight, exact wherever it exceeds
+    ``threshold``. A pixel's later Gaussians weigh at most its transmittance, so on the
+    CPU its pixels stop once that falls to the threshold: the isolated pass with every
+    Gaussian in one group, which skips the deep rows a plain render composites."""
+    if st.means.is_cuda:
+        return rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
+    one = torch.zeros(len(st), dtype=torch.long)
+    return isolated_group_weights(st.means, st.quats, st.scales, st.opacities, one, vm, K, cam.width, cam.height,
+                                  min_weight=threshold)
+
+
+def _add_view(out: ViewStats, v: int, cam, r, voters: np.ndarray, sizes: np.ndarray, threshold: float) -> None:
+    """The filters of paper 4.3 on one view's render ``r``, appended to ``out``.
+    voters: [N] opaque Gaussians of some group; sizes: [G] Gaussians a group (>= 1)."""
+    gids, G = out.group_ids, out.num_groups
+    sig_all, m2, radii = r.max_weight.cpu().numpy(), r.means2d.cpu().numpy(), r.radii.cpu().numpy()
+    inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
+    valid = voters & (sig_all > threshold) & inside & (radii > 0).all(1)
+    idx = np.nonzero(valid)[0].astype(np.int32)
+    out.gid.append(idx)
+    out.px.append(np.floor(m2[idx, 0]).astype(np.int32))
+    out.py.append(np.floor(m2[idx, 1]).astype(np.int32))
+    out.sig.append(sig_all[idx].astype(np.float32))
+    gv = gids[idx]
+    out.visibility[v] = np.bincount(gv, minlength=G) / sizes
+    if len(idx):
+        ext = radii[idx]
+        x1, y1 = m2[idx, 0] - ext[:, 0], m2[idx, 1] - ext[:, 1]
+        x2, y2 = m2[idx, 0] + ext[:, 0], m2[idx, 1] + ext[:, 1]
+        bx = out.boxes[v]
+        for arr, col, fn in ((x1, 0, np.fmin), (y1, 1, np.fmin), (x2, 2, np.fmax), (y2, 3, np.fmax)):
+            tmp = np.full(G, np.nan)
+            fn.at(tmp, gv, arr)
+            bx[:, col] = tmp
+        bx[:, [0, 2]] = np.clip(bx[:, [0, 2]], 0, cam.width)
+        bx[:, [1, 3]] = np.clip(bx[:, [1, 3]], 0, cam.height)
 
 
 def save_view_stats(path: str | Path, vs: ViewStats) -> None:

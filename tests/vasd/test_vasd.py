@@ -93,3 +93,53 @@ def test_isolated_significance_ignores_occluders_occlusion_aware_does_not():
                                progress=False)
     assert iso.visibility[0, 1] == pytest.approx(alone.visibility[0, 0])  # as if rendered alone
     assert iso.visibility[0, 1] > 0.1 and occ.visibility[0, 1] < iso.visibility[0, 1] / 2
+
+
+def _dense_cloud(n=1500, seed=3):
+    """Many overlapping Gaussians, so pixels saturate and the deep rows matter."""
+    rng = np.random.default_rng(seed)
+    means = rng.normal(0, 0.35, (n, 3))
+    q = rng.normal(size=(n, 4))
+    m = GaussianModel.from_activated(means, rng.uniform(0.02, 0.12, (n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True),
+                                     rng.uniform(0.05, 0.99, n), rgb=rng.uniform(0, 1, (n, 3)))
+    return m, rng
+
+
+def test_occlusion_aware_significance_is_the_full_render_above_the_threshold():
+    # Pixels stop once their transmittance falls to the threshold: the valid Gaussians and
+    # their significances must be the plain render's, bit for bit.
+    from gaussdet.render import rasterize
+    m, rng = _dense_cloud()
+    st = scene_tensors(m)
+    cs = cams(3)
+    vs = compute_view_stats(st, cs, rng.integers(0, 7, len(m.means)), "0", VASDConfig(), progress=False)
+    for v, c in enumerate(cs):
+        vm, K = camera_tensors(c)
+        r = rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, c.width, c.height)
+        m2, sig = r.means2d.numpy(), r.max_weight.numpy()
+        inside = (m2[:, 0] >= 0) & (m2[:, 0] < c.width) & (m2[:, 1] >= 0) & (m2[:, 1] < c.height)
+        valid = (sig > 0.2) & inside & (m.opacities > 0.1) & (r.radii.numpy() > 0).all(1)
+        assert 50 < valid.sum() < len(valid) / 2  # a test of something: many pass, many are hidden
+        np.testing.assert_array_equal(vs.gid[v], np.nonzero(valid)[0])
+        np.testing.assert_array_equal(vs.sig[v], sig[valid].astype(np.float32))
+
+
+@pytest.mark.parametrize("occlusion_aware", [True, False])
+def test_all_levels_at_once_equal_each_level_alone_and_share_a_render(monkeypatch, occlusion_aware):
+    import gaussdet.vasd.stats as stats
+    m, rng = _dense_cloud(600)
+    st = scene_tensors(m)
+    cs = cams(4)
+    levels = {"s": rng.integers(-1, 9, len(m.means)), "m": rng.integers(0, 4, len(m.means))}
+    cfg = VASDConfig(occlusion_aware=occlusion_aware)
+    calls = []
+    real = stats.isolated_group_weights
+    monkeypatch.setattr(stats, "isolated_group_weights", lambda *a, **k: calls.append(1) or real(*a, **k))
+    both = stats.compute_levels_view_stats(st, cs, levels, cfg, progress=False)
+    assert len(calls) == len(cs) * (1 if occlusion_aware else len(levels))
+    for lv, gids in levels.items():
+        one = compute_view_stats(st, cs, gids, lv, cfg, progress=False)
+        for a, b in zip(both[lv].gid + both[lv].sig + both[lv].px, one.gid + one.sig + one.px):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(both[lv].visibility, one.visibility)
+        np.testing.assert_array_equal(both[lv].boxes, one.boxes)
