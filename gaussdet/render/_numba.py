@@ -426,6 +426,20 @@ def _best(bestv, ts):
     return best
 
 
+@njit(inline="always")
+def _any_live(T, r0, r1, q0, q1, rowleft):
+    """Whether the box rows [r0, r1) x lanes [q0, q1) hold an unfinished pixel (T > 0).
+    Outside its box a Gaussian's alpha is 0 and a finished pixel takes no weight, so a
+    Gaussian that covers only finished pixels changes nothing: it is skipped before its
+    setup (deep in a saturated tile, most are)."""
+    for r in range(r0, r1):
+        if rowleft[r] > 0:
+            for q in range(q0, q1):
+                if T[r, q] > 0.0:
+                    return True
+    return False
+
+
 @njit(parallel=True, fastmath=True)
 def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthreads, background, colors, alphas,
               wmax, pair_sum):
@@ -465,6 +479,8 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
             if r1 <= r0:
                 continue
             q0, q1 = max(px0 - x_lo, 0), px1 - x_lo
+            if not _any_live(T, r0, r1, q0, q1, rowleft):
+                continue
             fast, R, P = _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb)
             frow = rec[g, REC:]
             for q in range(ts):
@@ -566,9 +582,9 @@ def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alph
             if active[j] == 0:
                 continue
             g = ids[s + k]
-            _, _, py0, py1 = _box(rec[g, GX], rec[g, GY], rec[g, EXX], rec[g, EXY], x_lo, x_hi, y_lo, y_hi)
+            px0, px1, py0, py1 = _box(rec[g, GX], rec[g, GY], rec[g, EXX], rec[g, EXY], x_lo, x_hi, y_lo, y_hi)
             r0, r1 = py0 - y_lo, py1 - y_lo
-            if r1 <= r0:
+            if r1 <= r0 or not _any_live(T[j], r0, r1, max(px0 - x_lo, 0), px1 - x_lo, rowleft[j]):
                 continue
             fast, R, P = _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb)
             for q in range(ts):
@@ -635,6 +651,8 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
             if r1 <= r0:
                 continue
             q0, q1 = max(px0 - x_lo, 0), px1 - x_lo
+            if not _any_live(T, r0, r1, q0, q1, rowleft):
+                continue
             fast, R, P = _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb)
             for r in range(r0, r1):
                 if rowleft[r] == 0:
