@@ -50,39 +50,55 @@ class ClusterConfig:
             raise ConfigError(f"min_cluster_size must be >= 2, got {self.min_cluster_size}")
 
 
-def mask_prototypes(features: torch.Tensor, weights, targets, level: str, single_level: bool):
-    """Prototypes of all masks of a level over all views: ([M, d], [M, 2] (view, mask id))."""
-    d = 32 if single_level else LEVEL_PREFIX[level]
-    g = segment_normalize(features, single_level)
-    protos, index = [], []
-    for v, (W, t) in enumerate(zip(weights, targets)):  # W: ViewWeights
-        ids = torch.as_tensor(t[level])
-        valid = ids >= 0
-        if not bool(valid.any()):
-            continue
-        F = torch.nn.functional.normalize(W.render(g)[:, :d], dim=-1)
-        K = int(ids.max()) + 1
-        acc = torch.zeros(K, d).index_add_(0, ids[valid], F[valid])
-        present = torch.bincount(ids[valid], minlength=K) > 0
-        protos.append(torch.nn.functional.normalize(acc[present], dim=-1))
-        index.append(np.stack([np.full(int(present.sum()), v), np.nonzero(present.numpy())[0]], 1))
-    if not protos:
-        raise GaussDetError(f"no masks at level '{level}' to cluster")
-    return torch.cat(protos).numpy(), np.concatenate(index)
+def level_views(features: torch.Tensor, weights, targets, levels: list[str], single_level: bool,
+                rendered: bool = True, progress: bool = False):
+    """Every view rendered once for all levels: per level, the prototypes of its masks
+    over all views (normalised mean of their pixels' normalised rendered features) and,
+    when ``rendered``, each Gaussian's back-projected feature (the blending-weighted mean
+    over views of the normalised rendered features of the pixels it blends into; a
+    Gaussian seen nowhere keeps its own). A level reads a prefix of the same rendered
+    features, so one render a view serves all.
 
-
-def backprojected_feature(features: torch.Tensor, weights, level: str, single_level: bool) -> torch.Tensor:
-    """[N, d]: per Gaussian, the weighted mean over views of the normalised rendered
-    features of the pixels it blends into (a Gaussian seen nowhere keeps its own)."""
-    d = 32 if single_level else LEVEL_PREFIX[level]
+    Args:
+        features: [N, 32]; weights: one ViewWeights a view; targets: a view's
+            {level: [h*w] mask id (-1 none)}, as many as views or fewer.
+    Returns:
+        ({level: ([M, d] prototypes, [M, 2] (view, mask id))}, {level: [N, d]} or None).
+    """
     g = segment_normalize(features, single_level)
-    acc = torch.zeros(features.shape[0], d)
-    for W in weights:
-        F = torch.nn.functional.normalize(W.render(g)[:, :d], dim=-1)
-        W.backproject(F, acc)
-    seen = acc.norm(dim=-1) > 1e-8
-    own = level_feature(features, level, single_level)
-    return torch.where(seen[:, None], torch.nn.functional.normalize(acc, dim=-1), own)
+    dims = {lv: 32 if single_level else LEVEL_PREFIX[lv] for lv in levels}
+    protos, index = {lv: [] for lv in levels}, {lv: [] for lv in levels}
+    acc = {lv: torch.zeros(features.shape[0], dims[lv]) for lv in levels} if rendered else None
+    for v, W in enumerate(tqdm(weights, desc="grouping: mask prototypes", unit="view", disable=not progress)):
+        R = W.render(g)
+        for lv in levels:
+            F = torch.nn.functional.normalize(R[:, :dims[lv]], dim=-1)
+            if rendered:
+                W.backproject(F, acc[lv])
+            if v >= len(targets):
+                continue
+            ids = torch.as_tensor(targets[v][lv])
+            valid = ids >= 0
+            if not bool(valid.any()):
+                continue
+            K = int(ids.max()) + 1
+            sums = torch.zeros(K, dims[lv]).index_add_(0, ids[valid], F[valid])
+            present = torch.bincount(ids[valid], minlength=K) > 0
+            protos[lv].append(torch.nn.functional.normalize(sums[present], dim=-1))
+            index[lv].append(np.stack([np.full(int(present.sum()), v), np.nonzero(present.numpy())[0]], 1))
+    out = {}
+    for lv in levels:
+        if not protos[lv]:
+            raise GaussDetError(f"no masks at level '{lv}' to cluster")
+        out[lv] = (torch.cat(protos[lv]).numpy(), np.concatenate(index[lv]))
+    if not rendered:
+        return out, None
+    back = {}
+    for lv in levels:
+        seen = acc[lv].norm(dim=-1) > 1e-8
+        own = level_feature(features, lv, single_level)
+        back[lv] = torch.where(seen[:, None], torch.nn.functional.normalize(acc[lv], dim=-1), own)
+    return out, back
 
 
 def hdbscan_labels(X: np.ndarray, min_cluster_size: int, epsilon: float) -> np.ndarray:
@@ -96,8 +112,10 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
     out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.group_assignment, "min_cluster_size": cfg.min_cluster_size,
                            "epsilon": {lv: eps[lv] for lv in levels}, "single_level": single_level})
     out.features = features.numpy().astype(np.float32)
+    views, back = level_views(features, weights, targets, levels, single_level, cfg.group_assignment == "rendered",
+                              progress)
     for lv in tqdm(levels, desc="grouping: HDBSCAN", unit="level", disable=not progress):
-        protos, index = mask_prototypes(features, weights, targets, lv, single_level)
+        protos, index = views[lv]
         if len(protos) < cfg.min_cluster_size:
             raise GaussDetError(f"level '{lv}': only {len(protos)} masks over all views; "
                                 f"HDBSCAN needs at least {cfg.min_cluster_size} (more views or masks needed)")
@@ -107,8 +125,8 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
             raise GaussDetError(f"level '{lv}': HDBSCAN found no clusters among {len(protos)} masks")
         centers = np.stack([protos[labels == i].mean(0) for i in range(k)])
         centers /= np.linalg.norm(centers, axis=1, keepdims=True).clip(1e-12)
-        if cfg.group_assignment == "rendered":
-            gf = backprojected_feature(features, weights, lv, single_level).numpy()
+        if back is not None:
+            gf = back.pop(lv).numpy()
         else:
             gf = level_feature(features, lv, single_level).numpy()
         name = "0" if single_level else lv
