@@ -418,6 +418,24 @@ def _blend_row(Trow, al, wrow, bestv, uts):
     return tr, kr
 
 
+@njit(inline="always", fastmath=True)
+def _blend_row_stop(Trow, al, wrow, uts, stop):
+    """:func:`_blend_row` (weights only), where a pixel also finishes once its transmittance
+    falls to ``stop``, after taking the Gaussian that took it there: later weights there
+    are below ``stop``. Returns the pixels newly finished."""
+    kr = 0
+    for q in range(np.uint64(0), uts):
+        a_ = al[q]
+        Tp = Trow[q]
+        nT = Tp * (1.0 - a_)
+        kill = nT <= T_MIN  # also every finished pixel (Tp < 0)
+        fin = kill | (nT <= stop)
+        wrow[q] = 0.0 if kill else a_ * Tp
+        Trow[q] = -abs(Tp) if kill else (-nT if fin else nT)
+        kr += 1 if (fin & (Tp > 0.0)) else 0
+    return kr
+
+
 @njit(inline="always")
 def _best(bestv, ts):
     best = 0.0
@@ -630,6 +648,7 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
     counts = np.zeros(start.shape[0] - 1, np.int64)
     write = out_w.shape[0] > 0
     uts = np.uint64(ts)
+    stop = max(min_w, T_MIN)  # below min_w a pixel has no weight left to give
     for i in nb.prange(perm.shape[0]):
         t = perm[i]
         s, e = start[t], start[t + 1]
@@ -639,7 +658,6 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
         T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
         al = np.zeros(ts)
         wrow = np.zeros(ts)
-        bestv = np.zeros(ts)  # unused here
         L = np.zeros(ts)
         Cb = np.zeros(ts)
         pos = offsets[t] if write else 0
@@ -659,7 +677,7 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
                     R, P = _skip_row(fast, rec, g, ts, L, Cb, R, P)
                     continue
                 R, P = _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max)
-                _, kr = _blend_row(T[r], al, wrow, bestv, uts)
+                kr = _blend_row_stop(T[r], al, wrow, uts, stop)
                 rowleft[r] -= kr
                 left -= kr
                 for q in range(q0, q1):
