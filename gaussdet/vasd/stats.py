@@ -98,7 +98,7 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
     """
     n = len(st)
     opaque = st.opacities.cpu().numpy() > cfg.opacity_threshold
-    outs, gts, sizes, voters = {}, {}, {}, {}
+    outs, gts, sizes = {}, {}, {}
     for level, group_ids in levels.items():
         gids = np.asarray(group_ids)
         if gids.shape != (n,):
@@ -107,7 +107,6 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
         if G == 0:
             raise GaussDetError(f"level '{level}' has no instance groups")
         gts[level] = torch.as_tensor(gids, device=st.means.device)
-        voters[level] = opaque & (gids >= 0)
         sizes[level] = np.maximum(np.bincount(gids[gids >= 0], minlength=G), 1).astype(np.float64)
         outs[level] = ViewStats(level, [c.name for c in cameras], [(c.width, c.height) for c in cameras], gids,
                                 [], [], [], [], np.zeros((len(cameras), G), np.float32),
@@ -120,12 +119,14 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
                                  disable=not progress)):
         vm, K = camera_tensors(cam, st.means.dtype, st.means.device)
         # Only significances above the threshold are used, so pixels may stop there.
-        r = _scene_significance(st, vm, K, cam, cfg.significance_threshold) if cfg.occlusion_aware else None
+        thr = cfg.significance_threshold
+        if cfg.occlusion_aware:
+            cands = _candidates(cam, _scene_significance(st, vm, K, cam, thr), opaque, thr)
         for level, out in outs.items():
             if not cfg.occlusion_aware:
-                r = isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gts[level], vm, K, cam.width,
-                                           cam.height, min_weight=cfg.significance_threshold)
-            _add_view(out, v, cam, r, voters[level], sizes[level], cfg.significance_threshold)
+                cands = _candidates(cam, isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gts[level],
+                                                                vm, K, cam.width, cam.height, min_weight=thr), opaque, thr)
+            _add_view(out, v, cam, cands, sizes[level])
     return outs
 
 
@@ -141,24 +142,35 @@ def _scene_significance(st, vm, K, cam, threshold: float):
                                   min_weight=threshold)
 
 
-def _add_view(out: ViewStats, v: int, cam, r, voters: np.ndarray, sizes: np.ndarray, threshold: float) -> None:
-    """The filters of paper 4.3 on one view's render ``r``, appended to ``out``.
-    voters: [N] opaque Gaussians of some group; sizes: [G] Gaussians a group (>= 1)."""
+def _candidates(cam, r, opaque: np.ndarray, threshold: float):
+    """The level-independent filters of paper 4.3 on one view's render ``r``: the opaque
+    Gaussians above the significance threshold whose projected centre lies in the image.
+    Returns (indices [C], centres [C, 2], significances [C], radii [C, 2])."""
+    sig_all = r.max_weight.cpu().numpy()
+    cand = np.nonzero(sig_all > threshold)[0]  # few of N: the other tests run on these alone
+    m2, radii = r.means2d.cpu().numpy()[cand], r.radii.cpu().numpy()[cand]
+    ok = (opaque[cand] & (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
+          & (radii[:, 0] > 0) & (radii[:, 1] > 0))
+    return cand[ok], m2[ok], sig_all[cand[ok]], radii[ok]
+
+
+def _add_view(out: ViewStats, v: int, cam, cands, sizes: np.ndarray) -> None:
+    """One view's valid Gaussians of ``out``'s groups (:func:`_candidates` of a group),
+    appended to ``out``. sizes: [G] Gaussians a group (>= 1)."""
     gids, G = out.group_ids, out.num_groups
-    sig_all, m2, radii = r.max_weight.cpu().numpy(), r.means2d.cpu().numpy(), r.radii.cpu().numpy()
-    inside = (m2[:, 0] >= 0) & (m2[:, 0] < cam.width) & (m2[:, 1] >= 0) & (m2[:, 1] < cam.height)
-    valid = voters & (sig_all > threshold) & inside & (radii > 0).all(1)
-    idx = np.nonzero(valid)[0].astype(np.int32)
+    cand, m2, sig, radii = cands
+    keep = gids[cand] >= 0
+    idx = cand[keep].astype(np.int32)
+    m2, sig, ext = m2[keep], sig[keep], radii[keep]
     out.gid.append(idx)
-    out.px.append(np.floor(m2[idx, 0]).astype(np.int32))
-    out.py.append(np.floor(m2[idx, 1]).astype(np.int32))
-    out.sig.append(sig_all[idx].astype(np.float32))
+    out.px.append(np.floor(m2[:, 0]).astype(np.int32))
+    out.py.append(np.floor(m2[:, 1]).astype(np.int32))
+    out.sig.append(sig.astype(np.float32))
     gv = gids[idx]
     out.visibility[v] = np.bincount(gv, minlength=G) / sizes
     if len(idx):
-        ext = radii[idx]
-        x1, y1 = m2[idx, 0] - ext[:, 0], m2[idx, 1] - ext[:, 1]
-        x2, y2 = m2[idx, 0] + ext[:, 0], m2[idx, 1] + ext[:, 1]
+        x1, y1 = m2[:, 0] - ext[:, 0], m2[:, 1] - ext[:, 1]
+        x2, y2 = m2[:, 0] + ext[:, 0], m2[:, 1] + ext[:, 1]
         bx = out.boxes[v]
         for arr, col, fn in ((x1, 0, np.fmin), (y1, 1, np.fmin), (x2, 2, np.fmax), (y2, 3, np.fmax)):
             tmp = np.full(G, np.nan)
