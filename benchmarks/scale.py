@@ -9,12 +9,14 @@ is excluded) as label maps of the level groups rendered at the mask resolution.
 
 Each stage is run on a sample and extrapolated linearly to the whole run; the JSON says
 what each timing covered and how it was scaled (``measured``, ``scale``, ``projected_s``),
-and the peak resident memory while the stage ran. Render-bound stages are measured with
-both CPU backends in the same run: the numba kernel (the default) and today's torch
-compositor (``--baseline``, the reference), so every speed-up is a ratio measured side
-by side. Detection is excluded (it is the detector's time: see benchmarks/detect.py).
+and the peak resident memory while the stage ran. Each timing is the best of ``--repeats``
+runs (3): on a shared machine single runs moved by 20-40% from one run to the next.
+Render-bound stages are measured with both CPU backends in the same run: the numba kernel
+(the default) and today's torch compositor (``--baseline``, the reference), so every
+speed-up is a ratio measured side by side. Detection is excluded (it is the detector's
+time: see benchmarks/detect.py).
 
-    python benchmarks/scale.py [--threads 2] [--views 200] [--sample-views 3]
+    python benchmarks/scale.py [--threads 2] [--views 200] [--sample-views 3] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from sklearn.cluster import KMeans
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 from benchmarks.kernel import scene as kernel_scene  # noqa: E402
-from gaussdet.grouping.cluster import hdbscan_labels  # noqa: E402
+from gaussdet.grouping.cluster import hdbscan_labels, level_views  # noqa: E402
 from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights  # noqa: E402
 from gaussdet.io.cameras import Camera, intrinsics, look_at  # noqa: E402
 from gaussdet.io.detections import Detections, ImageDetections  # noqa: E402
@@ -43,7 +45,7 @@ from gaussdet.masks.langsplat import MaskSet  # noqa: E402
 from gaussdet.query.knn import NeighborIndex  # noqa: E402
 from gaussdet.query.score import QueryConfig, score_query  # noqa: E402
 from gaussdet.render.view import render_label_map, render_view  # noqa: E402
-from gaussdet.vasd.stats import VASDConfig, compute_view_stats  # noqa: E402
+from gaussdet.vasd.stats import VASDConfig, compute_levels_view_stats  # noqa: E402
 from gaussdet.vasd.vasd import vasd_from_stats  # noqa: E402
 
 LEVELS = {"s": 600, "m": 300, "l": 100}
@@ -91,22 +93,37 @@ def ring_cameras(means: np.ndarray, n: int) -> list[Camera]:
     return cams
 
 
+REPEATS = 3  # every timing is the best of this many (a shared machine's slow spells move single runs by 20-40%)
+
+
+def timed(fn):
+    """(result, best seconds of REPEATS runs, peak resident MB over them)."""
+    best, peak = float("inf"), 0.0
+    for _ in range(REPEATS):
+        with Peak() as p:
+            out = fn()
+        best, peak = min(best, p.seconds), max(peak, p.peak)
+    return out, best, peak
+
+
 def stage(name, measured, scale, fn, report):
-    with Peak() as p:
-        out = fn()
-    report[name] = {"measured": measured, "measured_s": round(p.seconds, 3), "scale": round(scale, 2),
-                    "projected_s": round(p.seconds * scale, 1), "peak_rss_mb": round(p.peak, 1)}
+    out, sec, peak = timed(fn)
+    report[name] = {"measured": measured + (f", best of {REPEATS}" if REPEATS > 1 else ""), "measured_s": round(sec, 3),
+                    "scale": round(scale, 2), "projected_s": round(sec * scale, 1), "peak_rss_mb": round(peak, 1)}
     return out
 
 
 def main() -> None:
+    global REPEATS
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--views", type=int, default=200)
     ap.add_argument("--sample-views", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=REPEATS, help="each timing is the best of this many runs")
     ap.add_argument("--train-iterations", type=int, default=16,
                     help="instance-feature iterations timed (and half as many, for the one-off part)")
     args = ap.parse_args()
+    REPEATS = max(1, args.repeats)
     torch.set_num_threads(args.threads)
     numba.set_num_threads(args.threads)
     t_all = time.perf_counter()
@@ -140,14 +157,14 @@ def main() -> None:
     def train(name, sparse):
         times = {}
         for it in (args.train_iterations // 2, args.train_iterations):
-            with Peak() as p:
-                out = train_instance_features(st, weights, targets, lv_names,
-                                              FeatureConfig(iterations=it, sparse_step=sparse), progress=False)[0]
-            times[it] = (p.seconds, p.peak)
+            out, sec, peak = timed(lambda: train_instance_features(
+                st, weights, targets, lv_names, FeatureConfig(iterations=it, sparse_step=sparse), progress=False)[0])
+            times[it] = (sec, peak)
         (i1, (t1, _)), (i2, (t2, _)) = sorted(times.items())
         per_it = (t2 - t1) / (i2 - i1)
         once = max(t1 - i1 * per_it, 0.0)
-        rep[name] = {"measured": f"{i1} and {i2} iterations (one-off + per iteration)", "measured_s": round(t2, 3),
+        rep[name] = {"measured": f"{i1} and {i2} iterations (one-off + per iteration), best of {REPEATS} each",
+                     "measured_s": round(t2, 3),
                      "scale": round((once + ITERATIONS * per_it) / t2, 2),
                      "projected_s": round(once + ITERATIONS * per_it, 1), "per_iteration_s": round(per_it, 4),
                      "one_off_s": round(once, 2), "peak_rss_mb": round(max(p for _, p in times.values()), 1)}
@@ -155,22 +172,42 @@ def main() -> None:
 
     feats = train("grouping: instance features", True)
     train("grouping: instance features (reference: dense Adam, all Gaussians)", False)
-    stage("grouping: mask prototypes + assignment", f"{S} views", V / S,
-          lambda: [w.render(feats) for w in weights for _ in range(6)], rep)  # 3 levels x (prototypes, assignment)
+    # Prototypes and back-projected features of all levels (one render a view): timed over
+    # the sample views and over them twice, so the one-off work on all Gaussians (the
+    # normalisations, the accumulators) is not multiplied with the views.
+    group_t, _ = prepare_targets(ms, small, fcfg, dedup=False)  # what clustering reads, as in the run
+    times = {}
+    level_views(feats, weights[:1], group_t[:1], lv_names, False)  # warm-up: first-use costs are not the stage's
+    for k in (1, 2):
+        _, sec, peak = timed(lambda: level_views(feats, weights * k, group_t * k, lv_names, False))
+        times[k * S] = (sec, peak)
+    per_view = max(times[2 * S][0] - times[S][0], 0.0) / S
+    once = max(times[S][0] - S * per_view, 0.0)
+    rep["grouping: mask prototypes + assignment"] = {
+        "measured": f"{S} and {2 * S} views (one-off + per view), best of {REPEATS} each",
+        "measured_s": round(times[2 * S][0], 3),
+        "scale": round((once + V * per_view) / times[2 * S][0], 2), "projected_s": round(once + V * per_view, 1),
+        "per_view_s": round(per_view, 4), "one_off_s": round(once, 2),
+        "peak_rss_mb": round(max(p for _, p in times.values()), 1)}
     protos = np.random.default_rng(0).normal(size=(V * 60, 24)).astype(np.float64)
     protos /= np.linalg.norm(protos, axis=1, keepdims=True)
     stage("grouping: HDBSCAN", f"{len(protos)} prototypes x 1 level", 3,
           lambda: hdbscan_labels(protos, 5, 0.2), rep)
 
-    # VASD view statistics: one isolated-groups pass per view and level, both backends
+    # VASD view statistics, both backends. The default (occlusion-aware significance) renders
+    # each view once for all three levels; the paper's isolated-groups significance takes one
+    # pass per view and level (its numba cost: the per-level lines).
     cfg = VASDConfig()
     stats = {}
     for be in ("numba", "torch"):
         os.environ["GAUSSDET_CPU_BACKEND"] = be
-        for lv in ("s", "m", "l"):
-            stats[be, lv] = stage(f"VASD views ({be}, level {lv})", f"{S} views", V / S,
-                                  lambda: compute_view_stats(st, sample, levels[lv], lv, cfg, progress=False), rep)
+        got = stage(f"VASD views ({be}, levels s, m, l)", f"{S} views", V / S,
+                    lambda: compute_levels_view_stats(st, sample, levels, cfg, progress=False), rep)
+        stats.update({(be, lv): vs for lv, vs in got.items()})
     os.environ["GAUSSDET_CPU_BACKEND"] = "numba"
+    for lv in ("s", "m", "l"):
+        stage(f"VASD views, paper setting (isolated groups; numba, level {lv})", f"{S} views", V / S,
+              lambda: compute_levels_view_stats(st, sample, {lv: levels[lv]}, cfg.paper(), progress=False), rep)
 
     # label maps + VASD: simulated boxes around the projected centres of random groups
     rng = np.random.default_rng(1)
@@ -208,7 +245,7 @@ def main() -> None:
               lambda: [render_view(st, c, features=sel, backend=be) for c in sample[:2]], rep)
 
     def total(be):
-        return sum(v["projected_s"] for k, v in rep.items() if "(reference" not in k
+        return sum(v["projected_s"] for k, v in rep.items() if "(reference" not in k and "paper setting" not in k
                    and not ((be == "numba" and "torch" in k) or (be == "torch" and "numba" in k)))
 
     emit({
@@ -219,13 +256,15 @@ def main() -> None:
         "stages": rep,
         "projected_run_minus_detection_s": {"numba": round(total("numba"), 1), "torch": round(total("torch"), 1)},
         "speedup_vasd_views_numba_over_torch": round(
-            sum(rep[f"VASD views (torch, level {lv})"]["projected_s"] for lv in "sml")
-            / sum(rep[f"VASD views (numba, level {lv})"]["projected_s"] for lv in "sml"), 2),
+            rep["VASD views (torch, levels s, m, l)"]["projected_s"] / rep["VASD views (numba, levels s, m, l)"]["projected_s"], 2),
+        "projected_paper_setting_vasd_views_s": round(sum(
+            rep[f"VASD views, paper setting (isolated groups; numba, level {lv})"]["projected_s"] for lv in "sml"), 1),
         "speedup_instance_features_over_reference": round(
             rep["grouping: instance features (reference: dense Adam, all Gaussians)"]["projected_s"]
             / rep["grouping: instance features"]["projected_s"], 2),
         "benchmark_seconds": round(time.perf_counter() - t_all, 1),
-        "targets": {"projected_run_minus_detection_s_cpu": 3600},
+        "targets": {"projected_run_minus_detection_s_cpu": 3600, "projected_run_minus_detection_s_issue_25": 360,
+                    "instance_features_projected_s": 120},
     })
 
 
