@@ -14,8 +14,10 @@ cameras, into ``OUT/views/``):
    and a dome top around the core's centre (denser rings when many views are kept: the
    outside-in candidates are about 1.5x the views kept, up to 4x the base rings), each
    at the distance where the core fills
-   the frame (all of its box's opaque Gaussians inside, a margin kept; closer rings,
-   tried, cut the core); *inside-out*, from free points within the bulk (no opaque
+   the frame (all of its box's opaque Gaussians inside, a margin kept) and, for a flat
+   core (a table top, a floor with things on it), also at 0.65 of it, where small objects
+   fill more pixels (a single object keeps the framing distance: closer views cut it);
+   *inside-out*, from free points within the bulk (no opaque
    Gaussian within a clearance) looking outward, for rooms.
 3. **Which to keep** is measured, not guessed: :func:`gaussdet.views.choose_views`
    renders every candidate once and keeps the ``count`` that cover the opaque Gaussians
@@ -54,7 +56,14 @@ UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 # (elevation in degrees, azimuths) of the outside-in rings; 90 is the dome's top
 RINGS = ((-20.0, 8), (5.0, 16), (25.0, 16), (45.0, 12), (65.0, 8), (90.0, 1))
-DISTANCES = (1.0,)  # of the framing distance (closer rings crop the core: measured on the donut)
+# Each outside-in direction at the framing distance; a flat core (a table top or a floor with
+# things on it: at least FLAT times as wide, both ways, as it is tall) also gets one at
+# CLOSE of it, where its small objects fill more pixels. Measured on the cluttered preset
+# (seed 0, generated against captured views: LeRF-OVS 0.876 -> 0.957 of 0.958, Ref-LeRF
+# 0.794 -> 0.880 of 0.888); a single object (the donut: 2.45 times as wide as tall) keeps
+# the framing distance alone, since closer views cut it.
+CLOSE = 0.65
+FLAT = 4.0
 INSIDE_POINTS = 6  # free points the inside-out views look out from
 INSIDE_DIRECTIONS = ((0.0, 8), (-30.0, 4))  # (elevation, azimuths) from each
 GRID = 48  # cells along the bulk's longest side, for the density of the core
@@ -114,12 +123,14 @@ class Framing:
     counts: dict = field(default_factory=dict)
     _bulk: np.ndarray | None = field(default=None, repr=False)
     core_radius: np.ndarray | None = field(default=None, repr=False)  # [M] footprint of each core sample
+    flatness: float = 0.0  # the core's smaller horizontal span over its height (2nd-98th percentiles)
 
     def to_json(self) -> dict:
         r = lambda a: [round(float(x), 6) for x in a]  # noqa: E731
         lo, hi = np.percentile(self.core, [0, 100], axis=0) if len(self.core) else (self.centre, self.centre)
         return {"centre": r(self.centre), "up": r(self.up), "up_rule": self.up_rule, "core_lo": r(lo),
-                "core_hi": r(hi), "bulk_lo": r(self.bulk_lo), "bulk_hi": r(self.bulk_hi), **self.counts}
+                "core_hi": r(hi), "bulk_lo": r(self.bulk_lo), "bulk_hi": r(self.bulk_hi),
+                "flatness": round(float(self.flatness), 3), **self.counts}
 
 
 @dataclass
@@ -191,7 +202,21 @@ def frame_scene(means: np.ndarray, opacities: np.ndarray, config: GenerateConfig
     step = max(1, len(core) // CORE_SAMPLE)
     return Framing((clo + chi) / 2, up, rule, core[::step], bulk.min(0), bulk.max(0),
                    {"opaque_gaussians": int(ok.sum()), "bulk_gaussians": int(len(bulk)),
-                    "core_gaussians": int(len(core))}, bulk, core_r[::step])
+                    "core_gaussians": int(len(core))}, bulk, core_r[::step], _flatness(core[::step], up))
+
+
+def _flatness(core: np.ndarray, up: np.ndarray) -> float:
+    """The smaller of the core's two horizontal spans (along its principal axes) over its
+    height, each between the 2nd and 98th percentiles."""
+    if len(core) < 3:
+        return 0.0
+    c = core - core.mean(0)
+    e1, e2 = _basis(up)
+    flat = np.stack([c @ e1, c @ e2], 1)
+    _, axes = np.linalg.eigh(np.cov(flat.T))
+    spans = np.ptp(np.percentile(flat @ axes, [2, 98], axis=0), axis=0)
+    height = float(np.ptp(np.percentile(c @ up, [2, 98])))
+    return float(min(spans.min() / max(height, 1e-12), 1e6))  # a flat sheet: very flat, and finite
 
 
 def _up(bulk: np.ndarray, choice: str) -> tuple[np.ndarray, str]:
@@ -234,6 +259,7 @@ def candidate_cameras(framing: Framing, config: GenerateConfig = GenerateConfig(
     d_min = max(1e-3, 1e-3 * extent)
     # denser rings when many views are kept: the coverage choice needs candidates to leave
     k = int(min(4, max(1, math.ceil(1.5 * config.count / sum(n for _, n in RINGS)))))
+    distances = (1.0, CLOSE) if framing.flatness >= FLAT else (1.0,)
     poses, fams = [], []
     for ri, (el, n_ring) in enumerate(RINGS):
         n_az = n_ring * k if el < 90 else 1
@@ -242,7 +268,7 @@ def candidate_cameras(framing: Framing, config: GenerateConfig = GenerateConfig(
             e = math.radians(el)
             dirn = math.cos(e) * (math.cos(az) * e1 + math.sin(az) * e2) + math.sin(e) * up
             d = max(_framing_distance(framing.core - c, c, dirn, up, tx, ty, framing.core_radius), d_min)
-            for s in DISTANCES:
+            for s in distances:
                 poses.append(look_at(c + s * d * dirn, c, _roll_up(up, dirn, e1)))
                 fams.append("outside-in")
     for p in _free_points(framing, extent):
@@ -382,7 +408,8 @@ def describe(framing: Framing, config: GenerateConfig) -> str:
     lo, hi = np.percentile(framing.core, [0, 100], axis=0)
     size = " x ".join(f"{x:.3g}" for x in hi - lo)
     return (f"{config.count} views at {config.size[0]}x{config.size[1]} (fov {config.fov:g} deg) around a dense core "
-            f"of {framing.counts['core_gaussians']} Gaussians ({size}); up {_fmt(framing.up)} ({framing.up_rule})")
+            f"of {framing.counts['core_gaussians']} Gaussians ({size}"
+            f"{', flat: closer views too' if framing.flatness >= FLAT else ''}); up {_fmt(framing.up)} ({framing.up_rule})")
 
 
 def _fmt(v: np.ndarray) -> str:

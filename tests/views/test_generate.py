@@ -77,6 +77,26 @@ def test_up_rules():
     assert np.allclose(f.up, [-1, 0, 0]) and f.up_rule == "--up -x"
 
 
+def test_a_flat_core_gets_closer_views_too_and_a_compact_one_does_not(donut):
+    from gaussdet.views.generate import CLOSE, FLAT
+    rng = np.random.default_rng(2)
+    table = np.c_[rng.uniform(-0.8, 0.8, 8000), rng.uniform(-0.5, 0.5, 8000), rng.uniform(0, 0.15, 8000)]
+    ball = rng.normal(0, 0.3, (8000, 3))
+    out = {}
+    for name, pts in (("table", table), ("ball", ball)):
+        f = frame_scene(pts, np.ones(len(pts)), GenerateConfig(up="z"))
+        cams, fams = candidate_cameras(f, GenerateConfig(up="z", count=24))
+        far = [np.linalg.norm(c.center - f.centre) for c, fam in zip(cams, fams) if fam == "outside-in"]
+        out[name] = (f.flatness, far)
+    flat, far = out["table"]
+    assert flat >= FLAT and len(far) % 2 == 0  # each direction twice: the framing distance, then CLOSE of it
+    np.testing.assert_allclose(np.array(far[1::2]) / np.array(far[0::2]), CLOSE, rtol=1e-9)
+    flat, far = out["ball"]
+    assert flat < 2 and len(far) * 2 == len(out["table"][1])
+    m = donut  # a single object keeps the framing distance alone (closer views cut it)
+    assert frame_scene(m.means, m.opacities, GenerateConfig(), m.scales).flatness < FLAT
+
+
 def test_generated_views_frame_the_donut_and_are_deterministic(donut, tmp_path):
     cfg = GenerateConfig(count=8, size=(160, 120))
     a = generate_views(donut, cfg, tmp_path / "a")
