@@ -422,7 +422,8 @@ def _blend_row(Trow, al, wrow, bestv, uts):
 def _blend_row_stop(Trow, al, wrow, uts, stop):
     """:func:`_blend_row` (weights only), where a pixel also finishes once its transmittance
     falls to ``stop``, after taking the Gaussian that took it there: later weights there
-    are below ``stop``. Returns the pixels newly finished."""
+    are below ``stop``. Returns the pixels newly finished. (Apart from :func:`_blend_row`,
+    whose lane loop, the compositor's, then carries no extra compare and no unused max.)"""
     kr = 0
     for q in range(np.uint64(0), uts):
         a_ = al[q]

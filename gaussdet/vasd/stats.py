@@ -115,13 +115,14 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
                                       "significance_threshold": cfg.significance_threshold,
                                       "occlusion_aware": cfg.occlusion_aware})
     names = ", ".join(outs)
+    # Only significances above the threshold are used, so pixels may stop there.
+    thr = cfg.significance_threshold
+    one = torch.zeros(n, dtype=torch.long, device=st.means.device)  # every Gaussian in one group
     for v, cam in enumerate(tqdm(cameras, desc=f"VASD: views (level{'s' * (len(outs) > 1)} {names})", unit="view",
                                  disable=not progress)):
         vm, K = camera_tensors(cam, st.means.dtype, st.means.device)
-        # Only significances above the threshold are used, so pixels may stop there.
-        thr = cfg.significance_threshold
         if cfg.occlusion_aware:
-            cands = _candidates(cam, _scene_significance(st, vm, K, cam, thr), opaque, thr)
+            cands = _candidates(cam, _scene_significance(st, one, vm, K, cam, thr), opaque, thr)
         for level, out in outs.items():
             if not cfg.occlusion_aware:
                 cands = _candidates(cam, isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gts[level],
@@ -130,14 +131,14 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
     return outs
 
 
-def _scene_significance(st, vm, K, cam, threshold: float):
+def _scene_significance(st, one, vm, K, cam, threshold: float):
     """The full-scene render's per-Gaussian max weight, exact wherever it exceeds
     ``threshold``. A pixel's later Gaussians weigh at most its transmittance, so on the
     CPU its pixels stop once that falls to the threshold: the isolated pass with every
-    Gaussian in one group, which skips the deep rows a plain render composites."""
+    Gaussian in one group (``one``: [N] zeros), which skips the deep rows a plain render
+    composites."""
     if st.means.is_cuda:
         return rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
-    one = torch.zeros(len(st), dtype=torch.long)
     return isolated_group_weights(st.means, st.quats, st.scales, st.opacities, one, vm, K, cam.width, cam.height,
                                   min_weight=threshold)
 
