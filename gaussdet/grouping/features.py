@@ -147,13 +147,15 @@ class ViewWeights:
     def __init__(self, W: torch.Tensor):
         W = W.coalesce()
         self.shape = W.shape
-        rows, cols = W.indices()
-        self.cols, local = torch.unique(cols, sorted=True, return_inverse=True)
-        Wc = torch.sparse_coo_tensor(torch.stack([rows, local]), W.values(), (W.shape[0], len(self.cols)),
-                                     is_coalesced=True, check_invariants=False)
-        self.W = Wc.to_sparse_csr()
-        self.Wt = Wc.t().coalesce().to_sparse_csr()
-        self.nnz = W.values().numel()
+        rows, cols = (a.numpy() for a in W.indices())
+        vals = W.values()
+        crow, local, self.cols, tcrow, trows, perm = _compact_csr(rows, cols, W.shape[0], W.shape[1])
+        m = len(self.cols)
+        t = torch.from_numpy
+        self.cols = t(self.cols)
+        self.W = torch.sparse_csr_tensor(t(crow), t(local), vals, (W.shape[0], m), check_invariants=False)
+        self.Wt = torch.sparse_csr_tensor(t(tcrow), t(trows), vals[t(perm)], (m, W.shape[0]), check_invariants=False)
+        self.nnz = vals.numel()
 
     def render(self, f: torch.Tensor) -> torch.Tensor:
         """[N, D] -> [h*w, D], differentiable in f."""
@@ -169,6 +171,47 @@ class ViewWeights:
 
     def coverage(self) -> torch.Tensor:
         return torch.sparse.mm(self.W, torch.ones(len(self.cols), 1))[:, 0]
+
+
+@njit()
+def _compact_csr(rows, cols, n_rows, n_cols):
+    """A coalesced [n_rows, n_cols] COO (rows, cols [M], by row then column) with its
+    columns compacted to those present: (crow [n_rows + 1], local column [M], the present
+    columns [C] sorted) as CSR, and its transpose [C, n_rows] as CSR (crow [C + 1], rows
+    [M], perm [M]: the transposed entries' positions in the input). A stable counting sort
+    by column keeps each column's rows ascending: the coalesced order, in O(M)."""
+    m = rows.shape[0]
+    crow = np.zeros(n_rows + 1, np.int64)
+    remap = np.zeros(n_cols + 1, np.int64)
+    for k in range(m):
+        crow[rows[k] + 1] += 1
+        remap[cols[k] + 1] = 1
+    for r in range(n_rows):
+        crow[r + 1] += crow[r]
+    for c in range(n_cols):
+        remap[c + 1] += remap[c]  # remap[c]: how many present columns come before c
+    n_seen = remap[n_cols]
+    present = np.empty(n_seen, np.int64)
+    for c in range(n_cols):
+        if remap[c + 1] > remap[c]:
+            present[remap[c]] = c
+    local = np.empty(m, np.int64)
+    tcrow = np.zeros(n_seen + 1, np.int64)
+    for k in range(m):
+        lc = remap[cols[k]]
+        local[k] = lc
+        tcrow[lc + 1] += 1
+    for c in range(n_seen):
+        tcrow[c + 1] += tcrow[c]
+    fill = tcrow[:-1].copy()
+    trows = np.empty(m, np.int64)
+    perm = np.empty(m, np.int64)
+    for k in range(m):
+        j = fill[local[k]]
+        fill[local[k]] = j + 1
+        trows[j] = rows[k]
+        perm[j] = k
+    return crow, local, present, tcrow, trows, perm
 
 
 class _SparseRender(torch.autograd.Function):

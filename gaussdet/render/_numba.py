@@ -641,13 +641,15 @@ def isolated(start, ids, perm, rec, group, n_groups, width, height, tw, ts, alph
 
 
 @njit(parallel=True, fastmath=True)
-def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, offsets, out_pix, out_rec, out_w):
-    """The blending weights w >= min_w (and > 0) as (pixel y * W + x, record, w) triplets.
-    Called twice: with empty outputs it returns each tile's count [n_tiles]; then with
-    ``offsets`` (the counts' exclusive cumsum) and outputs of their total size it writes
-    tile t's triplets at offsets[t]: (tile, Gaussian, row, lane) order, whatever the threads."""
-    counts = np.zeros(start.shape[0] - 1, np.int64)
-    write = out_w.shape[0] > 0
+def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, out_pix, out_rec, out_w, used):
+    """The blending weights w >= min_w (and > 0) as (pixel y * W + x, record, w) triplets,
+    in one pass: thread th appends its tiles' triplets to out_pix / out_rec / out_w
+    [threads, cap] and counts them in used [threads] (zeroed here). A thread that finds
+    more than cap keeps counting without writing: the caller then runs again with cap at
+    least max(used). Which thread takes which tile varies; a pixel's triplets all come
+    from its tile, in depth order (:func:`sort_pixel_pairs` puts them in a fixed order)."""
+    used[:] = 0
+    cap = out_w.shape[1]
     uts = np.uint64(ts)
     stop = max(min_w, T_MIN)  # below min_w a pixel has no weight left to give
     for i in nb.prange(perm.shape[0]):
@@ -655,14 +657,14 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
         s, e = start[t], start[t + 1]
         if s == e:
             continue
+        tid = nb.get_thread_id()
         x_lo, y_lo, x_hi, y_hi = _tile(t, tw, ts, width, height)
         T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
         al = np.zeros(ts)
         wrow = np.zeros(ts)
         L = np.zeros(ts)
         Cb = np.zeros(ts)
-        pos = offsets[t] if write else 0
-        n_out = 0
+        pos = used[tid]
         for k in range(s, e):
             g = ids[k]
             px0, px1, py0, py1 = _box(rec[g, GX], rec[g, GY], rec[g, EXX], rec[g, EXY], x_lo, x_hi, y_lo, y_hi)
@@ -684,15 +686,49 @@ def pixel_pairs(start, ids, perm, rec, width, height, tw, ts, alpha_max, min_w, 
                 for q in range(q0, q1):
                     w = wrow[q]
                     if w > 0.0 and w >= min_w:
-                        if write:
-                            out_pix[pos + n_out] = (y_lo + r) * width + x_lo + q
-                            out_rec[pos + n_out] = g
-                            out_w[pos + n_out] = w
-                        n_out += 1
+                        if pos < cap:
+                            out_pix[tid, pos] = (y_lo + r) * width + x_lo + q
+                            out_rec[tid, pos] = g
+                            out_w[tid, pos] = w
+                        pos += 1
             if left == 0:
                 break
-        counts[t] = n_out
-    return counts
+        used[tid] = pos
+
+
+@njit()
+def sort_pixel_pairs(out_pix, out_rec, out_w, used, order, n_pix, rows, cols, vals):
+    """The threads' triplets (:func:`pixel_pairs`) as a coalesced COO matrix: rows (pixel)
+    [M], cols (Gaussian: ``order[record]``) [M] and vals [M], by row and then column.
+    A counting sort by pixel keeps each pixel's triplets in depth order; each pixel's few
+    are then insertion-sorted by Gaussian."""
+    ptr = np.zeros(n_pix + 1, np.int64)
+    for th in range(used.shape[0]):
+        for j in range(used[th]):
+            ptr[out_pix[th, j] + 1] += 1
+    for p in range(n_pix):
+        ptr[p + 1] += ptr[p]
+    fill = ptr[:-1].copy()
+    for th in range(used.shape[0]):
+        for j in range(used[th]):
+            p = out_pix[th, j]
+            m = fill[p]
+            fill[p] = m + 1
+            cols[m] = order[out_rec[th, j]]
+            vals[m] = out_w[th, j]
+    for p in range(n_pix):
+        a, b = ptr[p], ptr[p + 1]
+        for m in range(a, b):
+            rows[m] = p
+        for m in range(a + 1, b):
+            c, v = cols[m], vals[m]
+            k = m - 1
+            while k >= a and cols[k] > c:
+                cols[k + 1] = cols[k]
+                vals[k + 1] = vals[k]
+                k -= 1
+            cols[k + 1] = c
+            vals[k + 1] = v
 
 
 @njit(parallel=True)

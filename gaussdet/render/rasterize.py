@@ -299,9 +299,10 @@ _PREPARE = ("project", "_fix_runs", "records", "bin_tiles")
 _KERNEL_SETS = {
     "render": (_PREPARE + ("composite", "per_gaussian", "sum_pairs"), "the CPU renderer"),
     "isolated": (_PREPARE + ("isolated", "per_gaussian", "sum_pairs"), "the CPU renderer's isolated-groups pass"),
-    "pixel_weights": (_PREPARE + ("pixel_pairs",), "the CPU renderer's pixel weights"),
+    "pixel_weights": (_PREPARE + ("pixel_pairs", "sort_pixel_pairs"), "the CPU renderer's pixel weights"),
 }
 _ANNOUNCED: set[str] = set()
+_PAIRS_PER_PIXEL = [32.0]  # the pixel weights' buffer size: the last view's triplets a pixel, x 1.25
 
 
 def _announce_compile(kind: str) -> None:
@@ -355,9 +356,10 @@ def release_scratch() -> None:
 
 
 def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, K, width, height, eps2d, near, far,
-                   ts):
+                   ts, want_proj=True):
     """Project with the compiled kernel, order the visible Gaussians by depth, build their
-    records and bin them into ts-pixel tiles."""
+    records and bin them into ts-pixel tiles (and, with ``want_proj``, the projected means,
+    radii and depths as tensors: [N]-size copies the pixel weights do not use)."""
     if not 1 <= ts <= _numba.MAX_TILE:
         raise ValueError(f"the numba backend's tiles are 1 to {_numba.MAX_TILE} pixels wide, got tile_size={ts}")
     dt = means.dtype
@@ -376,8 +378,10 @@ def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, 
     n_pairs = _numba.records(prj, tiles, order, feats, depths, with_depth, rec, rtiles)
     ids = _scratch("ids", (n_pairs,), np.int32)
     start = _numba.bin_tiles(rtiles, tw, tw * th, numba.get_num_threads(), ids)
-    proj = (torch.from_numpy(np.ascontiguousarray(prj[:, :2])).to(dt), torch.from_numpy(radii),
-            torch.from_numpy(depths).to(dt))
+    proj = None
+    if want_proj:
+        proj = (torch.from_numpy(np.ascontiguousarray(prj[:, :2])).to(dt), torch.from_numpy(radii),
+                torch.from_numpy(depths).to(dt))
     return rec, order, start, ids, tw, th, proj
 
 
@@ -443,15 +447,25 @@ def _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, hei
                          min_weight) -> Tensor:
     n = means.shape[0]
     rec, order, start, ids, tw, th, _ = _numba_prepare(
-        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts)
+        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts,
+        want_proj=False)
     perm = _numba.tile_order(tw * th)
     args = (start, ids, perm, rec, width, height, tw, ts, float(alpha_max), float(min_weight))
-    none = np.zeros(0, np.int64)
-    counts = _numba.pixel_pairs(*args, none, none, np.zeros(0, np.int32), np.zeros(0))
-    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    total = int(counts.sum())
-    pix, recs, w = np.empty(total, np.int64), np.empty(total, np.int32), np.empty(total)
-    _numba.pixel_pairs(*args, offsets, pix, recs, w)
-    idx = torch.stack([torch.from_numpy(pix), torch.from_numpy(order[recs])])
-    val = torch.from_numpy(w).to(means.dtype)
-    return torch.sparse_coo_tensor(idx, val, (width * height, n), check_invariants=False).coalesce()
+    threads = numba.get_num_threads()
+    # One pass into per-thread buffers sized from the last view's triplets a pixel (a
+    # second pass only when a thread's share outgrows them: the first counted it exactly)
+    cap = int(_PAIRS_PER_PIXEL[0] * width * height / threads) + 4096
+    used = np.zeros(threads, np.int64)
+    for _ in range(2):
+        bufs = (_scratch("pp_pix", (threads, cap), np.int32), _scratch("pp_rec", (threads, cap), np.int32),
+                _scratch("pp_w", (threads, cap), np.float64))
+        _numba.pixel_pairs(*args, *bufs, used)
+        if used.max() <= cap:
+            break
+        cap = int(used.max())
+    total = int(used.sum())
+    _PAIRS_PER_PIXEL[0] = 1.25 * used.max() * threads / max(width * height, 1)
+    idx, val = np.empty((2, total), np.int64), np.empty(total)
+    _numba.sort_pixel_pairs(*bufs, used, order, width * height, idx[0], idx[1], val)
+    return torch.sparse_coo_tensor(torch.from_numpy(idx), torch.from_numpy(val).to(means.dtype), (width * height, n),
+                                   is_coalesced=True, check_invariants=False)

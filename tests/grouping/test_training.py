@@ -144,3 +144,31 @@ def test_row_kernels_on_threads_give_the_bits_of_one_block(monkeypatch):
     monkeypatch.setattr(features, "_threads", lambda: 4)
     assert torch.equal(train(), one)
     assert calls and max(calls) >= 4 * 97  # the threaded path ran, on several blocks
+
+
+def test_view_weights_compaction_is_torch_s_entry_for_entry():
+    """ViewWeights builds its compacted CSR and transpose with counting sorts: the same
+    crow / col / values as torch's unique + coalesce route, on random and edge patterns."""
+    from gaussdet.grouping.features import ViewWeights
+
+    rng = np.random.default_rng(3)
+
+    def torch_route(W):
+        rows, cols = W.indices()
+        ucols, local = torch.unique(cols, sorted=True, return_inverse=True)
+        Wc = torch.sparse_coo_tensor(torch.stack([rows, local]), W.values(), (W.shape[0], len(ucols)), check_invariants=True)
+        return ucols, Wc.coalesce().to_sparse_csr(), Wc.t().coalesce().to_sparse_csr()
+
+    def same(a, b):
+        return a.shape == b.shape and all(torch.equal(x, y) for x, y in (
+            (a.crow_indices(), b.crow_indices()), (a.col_indices(), b.col_indices()), (a.values(), b.values())))
+
+    for n_rows, n_cols, nnz in ((50, 300, 900), (7, 5, 0), (1, 1, 1), (40, 2000, 30)):
+        idx = torch.as_tensor(np.stack([rng.integers(0, n_rows, nnz), rng.integers(0, n_cols, nnz)]))
+        W = torch.sparse_coo_tensor(idx, torch.as_tensor(rng.random(nnz)), (n_rows, n_cols), check_invariants=True).coalesce()
+        vw = ViewWeights(W)
+        ucols, Wc, Wt = torch_route(W)
+        assert torch.equal(vw.cols, ucols) and same(vw.W, Wc) and same(vw.Wt, Wt)
+        f = torch.randn(n_cols, 4, dtype=torch.float64, requires_grad=True)
+        vw.render(f).sum().backward()
+        np.testing.assert_allclose(f.grad.numpy(), torch.sparse.mm(W.t(), torch.ones(n_rows, 4, dtype=torch.float64)).numpy())
