@@ -43,6 +43,16 @@ start finished. Per-Gaussian sums are kept per (tile, Gaussian) pair and added i
 order (:func:`sum_pairs`), so no result depends on the number of threads.
 Tiles are visited in a fixed shuffled order so the threads' shares of dense and empty
 image regions even out.
+
+**Why the first render waits seconds, not half a minute.** numba's ``parallel=True``
+passes cost compile time in proportion to the loop body they analyse. Projection,
+records, binning and the per-Gaussian gather only need a split of their rows, so they
+are ``nogil`` kernels run on row blocks from a few threads (:func:`run_blocks`); the
+compositor's prange loop only calls a per-tile function. The first garden render of a
+fresh install went from 21.6 s to 9.8 s of compile (benchmarks/compile.py; the
+compositor measured ~5% slower on garden views, within the machine's noise). The
+isolated and pixel-weight passes, which carry LeRF-scale runs, keep their tile bodies
+inside the loop.
 """
 
 from __future__ import annotations
@@ -52,7 +62,7 @@ import math
 import numba as nb
 import numpy as np
 
-from gaussdet.utils.jit import kernel_cache_dir, njit
+from gaussdet.utils.jit import kernel_cache_dir, njit, row_blocks, run_blocks
 
 __all__ = ["kernel_cache_dir"]  # where the kernels are cached (the compile notice names it)
 
@@ -70,7 +80,6 @@ GX, GY, CA, CB, CC, OP, EXX, EXY, EXP_MA, EXP_MB, EXP_PB, EXP_MC, LIM = range(13
 REC = 13
 
 
-@njit(parallel=True)
 def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, prj, tiles):
     """means [N, 3], quats [N, 4] wxyz, scales [N, 3], opacities [N]: any float dtype;
     viewmat [4, 4], K [3, 3] float64; prj [N, REC] float64 and tiles [N, 4] int32 are
@@ -79,11 +88,23 @@ def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, n
     box half-sizes, ...; the means for every Gaussian, the rest where ok), depths [N],
     radii [N, 2] int32,
     tiles [N, 4] int32 (x0, x1, y0, y1; end exclusive, ts-pixel tiles), ok [N] bool
-    (visible, finite, opacity >= 1/255, touches a tile)."""
+    (visible, finite, opacity >= 1/255, touches a tile).
+    Rows in blocks on a few threads (nogil kernels: parallel=True cost seconds of
+    compile here for a loop that needs no more than a split)."""
     n = means.shape[0]
     depths = np.zeros(n, np.float64)
     radii = np.zeros((n, 2), np.int32)
     ok = np.zeros(n, np.bool_)
+    threads = nb.get_num_threads()
+    run_blocks(_project_rows, [(lo, hi, means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far,
+                                ts, prj, tiles, depths, radii, ok) for lo, hi in row_blocks(n, threads)], threads)
+    return prj, depths, radii, tiles, ok
+
+
+@njit(nogil=True, error_model="numpy")
+def _project_rows(lo, hi, means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, prj, tiles,
+                  depths, radii, ok):
+    """:func:`project` of the Gaussians [lo, hi) into its outputs."""
     tw = (width + ts - 1) // ts
     th = (height + ts - 1) // ts
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -93,7 +114,7 @@ def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, n
     lim_yn = cy / fy + 0.3 * (0.5 * height / fy)
     R = viewmat[:3, :3].copy()
     t0, t1, t2 = viewmat[0, 3], viewmat[1, 3], viewmat[2, 3]
-    for i in nb.prange(n):
+    for i in range(lo, hi):
         mx, my, mz = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
         tx = R[0, 0] * mx + R[0, 1] * my + R[0, 2] * mz + t0
         ty = R[1, 0] * mx + R[1, 1] * my + R[1, 2] * mz + t1
@@ -162,30 +183,38 @@ def project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, n
         emb = math.exp(-cb)
         prj[i, EXP_MA], prj[i, EXP_MB], prj[i, EXP_PB], prj[i, EXP_MC] = math.exp(-ca), emb, 1.0 / emb, math.exp(-cc)
         prj[i, LIM] = math.log(255.0 * o) + 1e-9  # sigma above it: alpha < 1/255 for sure
-    return prj, depths, radii, tiles, ok
 
 
-@njit(parallel=True)
 def records(prj, tiles, order, feats, depths, with_depth, rec, rtiles):
     """One record per visible Gaussian, in depth order (a tile then reads them nearly in
     sequence): rec [V, REC + D (+ 1)] and their tile ranges [V, 4], record k for Gaussian
     order[k]; ``with_depth`` appends the camera depth as one more feature. rec and rtiles
     are the (scratch) outputs, of those shapes. Returns the number of (tile, record) pairs."""
-    v = order.shape[0]
+    threads = nb.get_num_threads()
+    blocks = row_blocks(order.shape[0], threads)
+    pairs = np.zeros(len(blocks), np.int64)
+    run_blocks(_records_rows, [(lo, hi, b, prj, tiles, order, feats, depths, with_depth, rec, rtiles, pairs)
+                               for b, (lo, hi) in enumerate(blocks)], threads)
+    return int(pairs.sum())
+
+
+@njit(nogil=True)
+def _records_rows(lo, hi, b, prj, tiles, order, feats, depths, with_depth, rec, rtiles, pairs):
+    """:func:`records` [lo, hi) into its outputs; their pairs into pairs[b]."""
     D = feats.shape[1]
-    pairs = 0
-    for k in nb.prange(v):
+    n_pairs = 0
+    for k in range(lo, hi):
         i = order[k]
         for j in range(REC):
             rec[k, j] = prj[i, j]
         for j in range(4):
             rtiles[k, j] = tiles[i, j]
-        pairs += (tiles[i, 1] - tiles[i, 0]) * (tiles[i, 3] - tiles[i, 2])
+        n_pairs += (tiles[i, 1] - tiles[i, 0]) * (tiles[i, 3] - tiles[i, 2])
         for d in range(D):
             rec[k, REC + d] = np.float64(feats[i, d])
         if with_depth:
             rec[k, REC + D] = depths[i]
-    return pairs
+    pairs[b] = n_pairs
 
 
 def depth_order(depths: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -226,40 +255,46 @@ def _fix_runs(order, hi, depths):
         i = j
 
 
-@njit(parallel=True)
 def bin_tiles(rtiles, tw, n_tiles, nchunks, ids):
     """rtiles: [V, 4] tile ranges (end exclusive) of the records, in depth order.
     Returns start [n_tiles + 1] int64 and fills ids [M] int32: tile t holds the records
     ids[start[t]:start[t+1]], in depth order. ``nchunks`` slices of the records are
-    counted and filled in parallel. ids: the output, sized to the number of pairs
-    (:func:`records` counts them)."""
+    counted and filled on threads, a slice's records after the previous slice's in each
+    tile. ids: the output, sized to the number of pairs (:func:`records` counts them)."""
     v = rtiles.shape[0]
     step = (v + nchunks - 1) // nchunks
-    counts = np.zeros((nchunks, n_tiles + 1), np.int64)
-    for ch in nb.prange(nchunks):
-        for k in range(ch * step, min(v, (ch + 1) * step)):
-            for ty in range(rtiles[k, 2], rtiles[k, 3]):
-                for tx in range(rtiles[k, 0], rtiles[k, 1]):
-                    counts[ch, ty * tw + tx] += 1
+    chunks = [(ch, ch * step, min(v, (ch + 1) * step)) for ch in range(nchunks)]
+    threads = min(nb.get_num_threads(), nchunks)
+    counts = np.zeros((nchunks, n_tiles), np.int64)
+    run_blocks(_bin_count, [(ch, lo, hi, rtiles, tw, counts) for ch, lo, hi in chunks], threads)
+    per_tile = counts.sum(axis=0)
     start = np.zeros(n_tiles + 1, np.int64)
-    fill = np.zeros((nchunks, n_tiles), np.int64)
-    pos = 0
-    for t in range(n_tiles):
-        start[t] = pos
-        for ch in range(nchunks):
-            fill[ch, t] = pos
-            pos += counts[ch, t]
-    start[n_tiles] = pos
-    if pos != ids.shape[0]:
+    np.cumsum(per_tile, out=start[1:])
+    if start[-1] != ids.shape[0]:
         raise ValueError("bin_tiles: ids does not have one slot per (tile, record) pair")
-    for ch in nb.prange(nchunks):
-        for k in range(ch * step, min(v, (ch + 1) * step)):
-            for ty in range(rtiles[k, 2], rtiles[k, 3]):
-                for tx in range(rtiles[k, 0], rtiles[k, 1]):
-                    t = ty * tw + tx
-                    ids[fill[ch, t]] = k
-                    fill[ch, t] += 1
+    fill = start[:-1][None, :] + np.cumsum(counts, axis=0) - counts  # chunk ch's first slot in each tile
+    run_blocks(_bin_fill, [(ch, lo, hi, rtiles, tw, fill, ids) for ch, lo, hi in chunks], threads)
     return start
+
+
+@njit(nogil=True)
+def _bin_count(ch, lo, hi, rtiles, tw, counts):
+    """counts[ch, t]: how many of the records [lo, hi) touch tile t."""
+    for k in range(lo, hi):
+        for ty in range(rtiles[k, 2], rtiles[k, 3]):
+            for tx in range(rtiles[k, 0], rtiles[k, 1]):
+                counts[ch, ty * tw + tx] += 1
+
+
+@njit(nogil=True)
+def _bin_fill(ch, lo, hi, rtiles, tw, fill, ids):
+    """The records [lo, hi) into their tiles' slots from fill[ch] on, in order."""
+    for k in range(lo, hi):
+        for ty in range(rtiles[k, 2], rtiles[k, 3]):
+            for tx in range(rtiles[k, 0], rtiles[k, 1]):
+                t = ty * tw + tx
+                ids[fill[ch, t]] = k
+                fill[ch, t] += 1
 
 
 @njit(inline="always")
@@ -378,13 +413,13 @@ def _skip_row(fast, rec, g, ts, L, Cb, R, P):
     return R, P
 
 
-@njit(inline="always")
+@njit()
 def _tile(t, tw, ts, width, height):
     x_lo, y_lo = (t % tw) * ts, (t // tw) * ts
     return x_lo, y_lo, min(x_lo + ts, width), min(y_lo + ts, height)
 
 
-@njit(inline="always")
+@njit()
 def _tile_start(ts, x_lo, x_hi, y_lo, y_hi):
     """A tile's transmittance [ts, ts] (< 0: finished, |T| final; padding starts finished),
     its unfinished pixels per row and in all."""
@@ -437,7 +472,7 @@ def _blend_row_stop(Trow, al, wrow, uts, stop):
     return kr
 
 
-@njit(inline="always")
+@njit()
 def _best(bestv, ts):
     best = 0.0
     for q in range(ts):
@@ -474,83 +509,89 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
     the T rule, and the tile ends when all its pixels have."""
     wmax[:] = 0.0
     pair_sum[:] = 0.0
-    uts = np.uint64(ts)
-    uD = np.uint64(D)
     for i in nb.prange(perm.shape[0]):
         t = perm[i]
-        s, e = start[t], start[t + 1]
-        if s == e:
-            continue
-        tid = nb.get_thread_id()
-        x_lo, y_lo, x_hi, y_hi = _tile(t, tw, ts, width, height)
-        T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
-        acc = np.zeros((D if D < WIDE else 0, ts, ts))
-        acc_wide = np.zeros((ts, ts, D if D >= WIDE else 0))
-        al = np.zeros(ts)
-        wrow = np.zeros(ts)
-        bestv = np.zeros(ts)
-        L = np.zeros(ts)
-        Cb = np.zeros(ts)
-        for k in range(s, e):
-            g = ids[k]
-            px0, px1, py0, py1 = _box(rec[g, GX], rec[g, GY], rec[g, EXX], rec[g, EXY], x_lo, x_hi, y_lo, y_hi)
-            r0, r1 = py0 - y_lo, py1 - y_lo
-            if r1 <= r0:
-                continue
-            q0, q1 = max(px0 - x_lo, 0), px1 - x_lo
-            if not _any_live(T, r0, r1, q0, q1, rowleft):
-                continue
-            fast, R, P = _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb)
-            frow = rec[g, REC:]
-            for q in range(ts):
-                bestv[q] = 0.0
-            tot = 0.0
-            killed = 0
-            for r in range(r0, r1):
-                if rowleft[r] == 0:
-                    R, P = _skip_row(fast, rec, g, ts, L, Cb, R, P)
-                    continue
-                R, P = _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max)
-                tr, kr = _blend_row(T[r], al, wrow, bestv, uts)
-                rowleft[r] -= kr
-                killed += kr
-                tot += tr
-                if D == 3:  # RGB: one lane loop for the three channels
-                    f0, f1, f2 = frow[0], frow[1], frow[2]
-                    a0, a1, a2 = acc[0, r], acc[1, r], acc[2, r]
-                    for q in range(np.uint64(0), uts):
-                        w = wrow[q]
-                        a0[q] += w * f0
-                        a1[q] += w * f1
-                        a2[q] += w * f2
-                elif D < WIDE:  # few channels: one lane loop per channel
-                    for d in range(D):
-                        f = rec[g, REC + d]
-                        accr = acc[d, r]
-                        for q in range(np.uint64(0), uts):
-                            accr[q] += wrow[q] * f
-                else:  # many: one channel loop per pixel of the box
-                    for q in range(q0, q1):
-                        w = wrow[q]
-                        accq = acc_wide[r, q]
-                        for d in range(np.uint64(0), uD):
-                            accq[d] += w * frow[d]
-            if tot > 0.0:
-                best = _best(bestv, ts)
-                if best > wmax[tid, g]:
-                    wmax[tid, g] = best
-                pair_sum[k] = tot
-            left -= killed
-            if left == 0:
-                break
-        for y in range(y_lo, y_hi):
-            for x in range(x_lo, x_hi):
-                Tf = abs(T[y - y_lo, x - x_lo])
-                alphas[y, x] = 1.0 - Tf
-                for d in range(D):
-                    c = acc[d, y - y_lo, x - x_lo] if D < WIDE else acc_wide[y - y_lo, x - x_lo, d]
-                    colors[y, x, d] = c + Tf * background[d]
+        if start[t] < start[t + 1]:
+            _composite_tile(t, nb.get_thread_id(), start, ids, rec, D, width, height, tw, ts, alpha_max, background,
+                            colors, alphas, wmax, pair_sum)
 
+
+@njit(fastmath=True, error_model="numpy")
+def _composite_tile(t, tid, start, ids, rec, D, width, height, tw, ts, alpha_max, background, colors, alphas, wmax,
+                    pair_sum):
+    """:func:`composite` of tile t on thread tid. Apart from the prange loop: numba's
+    parallel passes then see a few lines, not this body (seconds less to compile)."""
+    s, e = start[t], start[t + 1]
+    uts = np.uint64(ts)
+    uD = np.uint64(D)
+    x_lo, y_lo, x_hi, y_hi = _tile(t, tw, ts, width, height)
+    T, rowleft, left = _tile_start(ts, x_lo, x_hi, y_lo, y_hi)
+    acc = np.zeros((D if D < WIDE else 0, ts, ts))
+    acc_wide = np.zeros((ts, ts, D if D >= WIDE else 0))
+    al = np.zeros(ts)
+    wrow = np.zeros(ts)
+    bestv = np.zeros(ts)
+    L = np.zeros(ts)
+    Cb = np.zeros(ts)
+    for k in range(s, e):
+        g = ids[k]
+        px0, px1, py0, py1 = _box(rec[g, GX], rec[g, GY], rec[g, EXX], rec[g, EXY], x_lo, x_hi, y_lo, y_hi)
+        r0, r1 = py0 - y_lo, py1 - y_lo
+        if r1 <= r0:
+            continue
+        q0, q1 = max(px0 - x_lo, 0), px1 - x_lo
+        if not _any_live(T, r0, r1, q0, q1, rowleft):
+            continue
+        fast, R, P = _pair_setup(rec, g, x_lo, y_lo, ts, r0, r1, L, Cb)
+        frow = rec[g, REC:]
+        for q in range(ts):
+            bestv[q] = 0.0
+        tot = 0.0
+        killed = 0
+        for r in range(r0, r1):
+            if rowleft[r] == 0:
+                R, P = _skip_row(fast, rec, g, ts, L, Cb, R, P)
+                continue
+            R, P = _alpha_row(al, fast, rec, g, x_lo, y_lo, r, ts, L, Cb, R, P, alpha_max)
+            tr, kr = _blend_row(T[r], al, wrow, bestv, uts)
+            rowleft[r] -= kr
+            killed += kr
+            tot += tr
+            if D == 3:  # RGB: one lane loop for the three channels
+                f0, f1, f2 = frow[0], frow[1], frow[2]
+                a0, a1, a2 = acc[0, r], acc[1, r], acc[2, r]
+                for q in range(np.uint64(0), uts):
+                    w = wrow[q]
+                    a0[q] += w * f0
+                    a1[q] += w * f1
+                    a2[q] += w * f2
+            elif D < WIDE:  # few channels: one lane loop per channel
+                for d in range(D):
+                    f = rec[g, REC + d]
+                    accr = acc[d, r]
+                    for q in range(np.uint64(0), uts):
+                        accr[q] += wrow[q] * f
+            else:  # many: one channel loop per pixel of the box
+                for q in range(q0, q1):
+                    w = wrow[q]
+                    accq = acc_wide[r, q]
+                    for d in range(np.uint64(0), uD):
+                        accq[d] += w * frow[d]
+        if tot > 0.0:
+            best = _best(bestv, ts)
+            if best > wmax[tid, g]:
+                wmax[tid, g] = best
+            pair_sum[k] = tot
+        left -= killed
+        if left == 0:
+            break
+    for y in range(y_lo, y_hi):
+        for x in range(x_lo, x_hi):
+            Tf = abs(T[y - y_lo, x - x_lo])
+            alphas[y, x] = 1.0 - Tf
+            for d in range(D):
+                c = acc[d, y - y_lo, x - x_lo] if D < WIDE else acc_wide[y - y_lo, x - x_lo, d]
+                colors[y, x, d] = c + Tf * background[d]
 
 
 @njit(parallel=True, fastmath=True)
@@ -731,12 +772,19 @@ def sort_pixel_pairs(out_pix, out_rec, out_w, used, order, n_pix, rows, cols, va
             vals[k + 1] = v
 
 
-@njit(parallel=True)
 def per_gaussian(order, wmax, ids, pair_sum, out_max, out_sum):
     """Per-record max weight (over the threads' buffers) and summed weight (pairs added in
     tile order) into the per-Gaussian outputs [N] (zero where not visible)."""
     sums = sum_pairs(ids, pair_sum, order.shape[0])
-    for k in nb.prange(order.shape[0]):
+    threads = nb.get_num_threads()
+    run_blocks(_per_gaussian_rows, [(lo, hi, order, wmax, sums, out_max, out_sum)
+                                    for lo, hi in row_blocks(order.shape[0], threads)], threads)
+
+
+@njit(nogil=True)
+def _per_gaussian_rows(lo, hi, order, wmax, sums, out_max, out_sum):
+    """:func:`per_gaussian` of the records [lo, hi)."""
+    for k in range(lo, hi):
         best = 0.0
         for th in range(wmax.shape[0]):
             best = max(best, wmax[th, k])

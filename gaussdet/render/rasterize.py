@@ -293,12 +293,13 @@ def _use_numba(backend: str, means: Tensor) -> bool:
 
 # What each kernel takes to compile on first use (seconds, the 2-core development machine:
 # benchmarks/results/compile.json); the inputs of the one-line notice below.
-_COMPILE_S = {"project": 6.1, "_fix_runs": 0.3, "records": 1.2, "bin_tiles": 3.4, "composite": 17.0,
-              "per_gaussian": 1.0, "sum_pairs": 0.3, "isolated": 11.8, "pixel_pairs": 11.1}
-_PREPARE = ("project", "_fix_runs", "records", "bin_tiles")
+_COMPILE_S = {"_project_rows": 1.3, "_fix_runs": 0.2, "_records_rows": 0.3, "_bin_count": 0.1, "_bin_fill": 0.1,
+              "composite": 6.5, "_per_gaussian_rows": 0.2, "sum_pairs": 0.4, "isolated": 9.0, "pixel_pairs": 6.2,
+              "sort_pixel_pairs": 0.5}
+_PREPARE = ("_project_rows", "_fix_runs", "_records_rows", "_bin_count", "_bin_fill")
 _KERNEL_SETS = {
-    "render": (_PREPARE + ("composite", "per_gaussian", "sum_pairs"), "the CPU renderer"),
-    "isolated": (_PREPARE + ("isolated", "per_gaussian", "sum_pairs"), "the CPU renderer's isolated-groups pass"),
+    "render": (_PREPARE + ("composite", "_per_gaussian_rows", "sum_pairs"), "the CPU renderer"),
+    "isolated": (_PREPARE + ("isolated", "_per_gaussian_rows", "sum_pairs"), "the CPU renderer's isolated-groups pass"),
     "pixel_weights": (_PREPARE + ("pixel_pairs", "sort_pixel_pairs"), "the CPU renderer's pixel weights"),
 }
 _ANNOUNCED: set[str] = set()

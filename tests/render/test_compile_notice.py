@@ -50,7 +50,7 @@ def test_kernels_are_cached_in_the_user_cache_folder(tmp_path):
     """Without $NUMBA_CACHE_DIR: $XDG_CACHE_HOME/gaussdet/numba, whatever the package
     folder's permissions; other numba users keep numba's own setting."""
     code = ("import numba; from gaussdet.render import _numba; from gaussdet.grouping import features; "
-            "print(_numba.kernel_cache_dir()); print(_numba.project._cache._cache_path); "
+            "print(_numba.kernel_cache_dir()); print(_numba._project_rows._cache._cache_path); "
             "print(features._adam_rows._cache._cache_path); print(repr(numba.config.CACHE_DIR))")
     p = _run({"XDG_CACHE_HOME": str(tmp_path)}, code)
     assert p.returncode == 0, p.stderr[-3000:]
