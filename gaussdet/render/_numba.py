@@ -520,7 +520,8 @@ def composite(start, ids, perm, rec, D, width, height, tw, ts, alpha_max, nthrea
 def _composite_tile(t, tid, start, ids, rec, D, width, height, tw, ts, alpha_max, background, colors, alphas, wmax,
                     pair_sum):
     """:func:`composite` of tile t on thread tid. Apart from the prange loop: numba's
-    parallel passes then see a few lines, not this body (seconds less to compile)."""
+    parallel passes then see a few lines, not this body (seconds less to compile). numpy's
+    error model, as a prange body has: zero-division checks made it 19% slower here."""
     s, e = start[t], start[t + 1]
     uts = np.uint64(ts)
     uD = np.uint64(D)
