@@ -48,6 +48,7 @@ from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
 from gaussdet.vasd.vasd import VASD, aggregate, bbox_baseline, vasd_from_stats
 from gaussdet.views import GenerateConfig, ViewSelection, ViewsConfig, choose_views, generate_views, render_images
+from gaussdet.views import generate as views_generate
 
 MASK_THRESHOLD = 0.5  # a pixel is in a query's mask when the selection gives >= half its weight
 OVERLAY_VIEWS = 3
@@ -271,7 +272,7 @@ class Pipeline:
     def _generated_scene(self, scene: Scene) -> Scene:
         gcfg = self.generation_config()
         folder = self.store.generated_views_dir
-        key = digest([self._key("gaussians"), asdict(gcfg)])
+        key = digest([self._key("gaussians"), asdict(gcfg), views_generate.RULES_VERSION])
         st = self.store.stage("generated views", folder / "views.json", {"key": key})
         t = time.perf_counter()
         cams = self.store.load_generated_cameras() if st.done() else None

@@ -68,6 +68,10 @@ INSIDE_POINTS = 6  # free points the inside-out views look out from
 INSIDE_DIRECTIONS = ((0.0, 8), (-30.0, 4))  # (elevation, azimuths) from each
 GRID = 48  # cells along the bulk's longest side, for the density of the core
 CORE_SAMPLE = 50_000  # core Gaussians used to frame a view (every one up to this)
+# The candidate and framing rules' version, part of a run's generated-views key: raise it
+# when they change, so an OUT/views/ made by an older rule is made again on resume
+# (2: closer views for a flat core).
+RULES_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -235,6 +235,27 @@ def test_damaged_generated_cameras_are_made_again(bare, tmp_path, caplog):
     assert all(np.allclose(a.viewmat, b.viewmat) for a, b in zip(first, again))
 
 
+def test_views_of_an_older_rule_are_made_again(bare, tmp_path, caplog, monkeypatch):
+    """The generated-views key holds the candidate rules' version: an OUT/views/ made by
+    an older rule is remade on resume, one made by this rule is reused."""
+    from gaussdet.config import DetectorConfig, MaskConfig, RunConfig
+    from gaussdet.pipeline import Pipeline
+    from gaussdet.views import generate
+
+    caplog.set_level("INFO", logger="gaussdet")
+    gt = bare["gt"]
+    cfg = RunConfig(labels=tuple(gt["object_categories"]), masks=MaskConfig(source="simulated"),
+                    detector=DetectorConfig(name="simulated"), generated_views=GenerateConfig(count=4, size=(64, 48)))
+    monkeypatch.setattr(generate, "RULES_VERSION", generate.RULES_VERSION - 1)
+    Pipeline(open_scene(bare["scene"]), cfg, tmp_path / "out", progress=False).scene
+    assert caplog.text.count("generating 4 views") == 1
+    Pipeline(open_scene(bare["scene"]), cfg, tmp_path / "out", progress=False).scene
+    assert caplog.text.count("generating 4 views") == 1  # same rule: reused
+    monkeypatch.undo()
+    Pipeline(open_scene(bare["scene"]), cfg, tmp_path / "out", progress=False).scene
+    assert caplog.text.count("generating 4 views") == 2  # the rule changed: made again
+
+
 def test_simulated_sources_at_any_camera(bare, tmp_path):
     from gaussdet.synth.sources import gt_instance_mask, simulated_detections
 
