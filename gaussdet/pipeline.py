@@ -516,7 +516,7 @@ class Pipeline:
                 todo[lv] = st
         # The levels not made yet: together where a view's render serves them all
         # (occlusion-aware significance), else one at a time, each saved when done.
-        batches = ([list(todo)] if todo else []) if vcfg.occlusion_aware else [[lv] for lv in todo]
+        batches = [list(todo)] if vcfg.occlusion_aware and todo else [[lv] for lv in todo]
         for batch in batches:
             t = time.perf_counter()
             made = compute_levels_view_stats(self.scene_tensors, self.model_scene.cameras,

@@ -149,10 +149,10 @@ class ViewWeights:
         self.shape = W.shape
         rows, cols = (a.numpy() for a in W.indices())
         vals = W.values()
-        crow, local, self.cols, tcrow, trows, perm = _compact_csr(rows, cols, W.shape[0], W.shape[1])
-        m = len(self.cols)
+        crow, local, present, tcrow, trows, perm = _compact_csr(rows, cols, W.shape[0], W.shape[1])
+        m = len(present)
         t = torch.from_numpy
-        self.cols = t(self.cols)
+        self.cols = t(present)
         self.W = torch.sparse_csr_tensor(t(crow), t(local), vals, (W.shape[0], m), check_invariants=False)
         self.Wt = torch.sparse_csr_tensor(t(tcrow), t(trows), vals[t(perm)], (m, W.shape[0]), check_invariants=False)
         self.nnz = vals.numel()

@@ -49,7 +49,7 @@ passes cost compile time in proportion to the loop body they analyse. Projection
 records, binning and the per-Gaussian gather only need a split of their rows, so they
 are ``nogil`` kernels run on row blocks from a few threads (:func:`run_blocks`); the
 compositor's prange loop only calls a per-tile function. The first garden render of a
-fresh install went from 21.6 s to 9.8 s of compile (benchmarks/compile.py; the
+fresh install went from 21.6 s to 10.2 s of compile (benchmarks/compile.py; the
 compositor measured ~5% slower on garden views, within the machine's noise). The
 isolated and pixel-weight passes, which carry LeRF-scale runs, keep their tile bodies
 inside the loop.

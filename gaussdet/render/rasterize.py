@@ -465,7 +465,8 @@ def _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, hei
             break
         cap = int(used.max())
     total = int(used.sum())
-    _PAIRS_PER_PIXEL[0] = 1.25 * used.max() * threads / max(width * height, 1)
+    if total:  # an empty view (a camera facing away) says nothing about the next one's size
+        _PAIRS_PER_PIXEL[0] = 1.25 * used.max() * threads / max(width * height, 1)
     idx, val = np.empty((2, total), np.int64), np.empty(total)
     _numba.sort_pixel_pairs(*bufs, used, order, width * height, idx[0], idx[1], val)
     return torch.sparse_coo_tensor(torch.from_numpy(idx), torch.from_numpy(val).to(means.dtype), (width * height, n),
