@@ -3,8 +3,10 @@
 ``head_category``: the label it is about.
 "the apple on top of the rubik's cube" -> "apple": of the labels the sentence names (as
 whole words, a plural "s" allowed), the one it names first; the longest where two start
-at the same word ("rubber duck" before "duck"). None when it names no label: the
-expression is then answered without a prior, zero-shot as ever.
+at the same word ("rubber duck" before "duck"). A label followed directly by another
+modifies it, as English compounds end in their head: "the orange bowl" is a bowl,
+"the glass bottle" a bottle. None when it names no label: the expression is then
+answered without a prior, zero-shot as ever.
 
 ``view_dependent``: whether it names a direction relative to the viewer ("the leftmost
 mug", "the cup on the right", "the box in front"): such a sentence picks different
@@ -18,14 +20,21 @@ import re
 
 def head_category(sentence: str, labels) -> str | None:
     text = sentence.lower()
-    best = None
+    spans = []  # (start, -end, label) of every whole-word mention
     for lab in labels:
-        m = re.search(r"(?<![\w'])" + re.escape(lab.lower()) + r"(?:s|es)?(?![\w'])", text)
-        if m is not None:
-            key = (m.start(), -len(lab))
-            if best is None or key < best[0]:
-                best = (key, lab)
-    return best[1] if best else None
+        for m in re.finditer(r"(?<![\w'])" + re.escape(lab.lower()) + r"(?:s|es)?(?![\w'])", text):
+            spans.append((m.start(), -m.end(), lab))
+    if not spans:
+        return None
+    spans.sort()  # by start, the longest first where two start together
+    head, end = spans[0][2], -spans[0][1]
+    for start, neg_end, lab in spans[1:]:
+        if start < end:
+            continue  # inside the current mention ("duck" in "rubber duck")
+        if text[end:start].strip():
+            break  # a word between: the noun phrase ended
+        head, end = lab, -neg_end  # directly followed by another label: that one is the head
+    return head
 
 
 _VIEWER_WORDS = re.compile(r"\b(left|right|leftmost|rightmost|front|behind|nearest|closest|farthest|furthest)\b",
