@@ -345,7 +345,9 @@ def cmd_group(args) -> int:
         cfg = GroupingConfig(method=args.method, k=args.k, mask_side=args.mask_side,
                              features=FeatureConfig(iterations=args.iterations, single_level=args.single_level,
                                                     seed=args.seed),
-                             cluster=ClusterConfig(group_assignment=args.assignment))
+                             cluster=ClusterConfig(group_assignment=args.assignment,
+                                                   **({} if args.vote_candidates is None else
+                                                      {"vote_candidates": args.vote_candidates})))
         fp = Fingerprints(out / ".gaussdet" / "fingerprints.json")
         gs = scene.gaussians
         key = digest([array_digest(gs.means, gs.log_scales, gs.quats_raw, gs.opacity_logits),
@@ -453,6 +455,9 @@ def run_config(args) -> RunConfig:
     if args.paper:
         cfg = cfg.paper()
     v, q = cfg.vasd, cfg.query  # explicit choices win over the preset
+    if args.vote_candidates is not None:
+        g = cfg.grouping
+        cfg = replace(cfg, grouping=replace(g, cluster=replace(g.cluster, vote_candidates=args.vote_candidates)))
     if args.significance is not None:
         v = replace(v, occlusion_aware=args.significance == "occlusion-aware")
     if args.repair is not None:
@@ -660,6 +665,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=int, default=400, help="instance-feature training iterations")
     p.add_argument("--single-level", action="store_true", help="one 32-d level (ScanNet-style scenes)")
     p.add_argument("--grouping", default="hdbscan", choices=["hdbscan", "kmeans"])
+    p.add_argument("--vote-candidates", type=int,
+                   help="a Gaussian's nearest cluster centres its masks choose between (default: 2; 1 with --paper: "
+                        "the nearest centre, LaGa's rule)")
     p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
     p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
     p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
@@ -762,6 +770,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=64, help="clusters for --method kmeans")
     p.add_argument("--assignment", default="rendered", choices=["rendered", "feature"],
                    help="which Gaussian feature meets the cluster centres (feature = LaGa's)")
+    p.add_argument("--vote-candidates", type=int,
+                   help="a Gaussian's nearest cluster centres its masks choose between (default: 2; 1: the nearest "
+                        "centre, LaGa's rule)")
     p.add_argument("--import-laga", help="LaGa model folder")
     p.add_argument("--import-opengaussian", help="OpenGaussian model folder")
     p.add_argument("--import-npy", help="a .npy of group ids")

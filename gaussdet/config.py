@@ -177,10 +177,12 @@ class RunConfig:
         return self.labels if self.queries is None else self.queries
 
     def paper(self) -> "RunConfig":
-        """Every choice of the paper: isolated-groups significance, its K ensemble and
-        thresholds, groups as clustered, referring expressions answered alone, one 3D
-        answer per text. Everything else (inputs, labels, detector) kept."""
-        return replace(self, vasd=self.vasd.paper(), query=self.query.paper(), preset="paper")
+        """Every choice of the paper: each Gaussian in its nearest cluster centre (LaGa),
+        isolated-groups significance, its K ensemble and thresholds, groups as clustered,
+        referring expressions answered alone, one 3D answer per text. Everything else
+        (inputs, labels, detector) kept."""
+        grouping = replace(self.grouping, cluster=self.grouping.cluster.paper())
+        return replace(self, grouping=grouping, vasd=self.vasd.paper(), query=self.query.paper(), preset="paper")
 
     def with_scene(self, scene: SceneConfig | None) -> "RunConfig":
         return self if scene is None or scene == self.scene else replace(self, scene=scene)
@@ -211,6 +213,10 @@ class RunConfig:
             rep = d.get("vasd", {}).get("repair") if isinstance(d.get("vasd"), dict) else None
             if isinstance(rep, dict):  # written before repair's guards: keep what it ran (no guard)
                 d["vasd"]["repair"] = {"min_share": 0.0, "min_coherence": 0.0, **rep}
+            grp = d.get("grouping")
+            if isinstance(grp, dict) and isinstance(grp.get("cluster"), dict):
+                # written before the masks chose between centres: keep what it ran (the nearest)
+                grp["cluster"] = {"vote_candidates": 1, **grp["cluster"]}
             if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
                 if isinstance(d.get("vasd"), dict):
                     d["vasd"] = {"repair": None, **d["vasd"]}

@@ -431,15 +431,16 @@ class Pipeline:
         else:  # nothing outside the model views is read, not even to be hashed
             masks_key = fp.files(mdir / f"{cam.name}_s.npy" for cam in self.model_scene.cameras)
         base = {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"), "masks": masks_key}
-        st = self.store.stage("grouping", self.store.groups_path(g.method),
+        tag = g.file_tag
+        st = self.store.stage("grouping", self.store.groups_path(g.method, tag),
                               {**base, "grouping": asdict(replace(g, given=None))})
-        groups = self.store.load_groups(g.method, n) if st.done() else None
+        groups = self.store.load_groups(g.method, n, tag) if st.done() else None
         if groups is None:
             t = time.perf_counter()
             fkey = digest({**base, "features": asdict(g.features), "side": g.mask_side})
             groups, _ = build_groups(self.model_scene, mdir, g, (self.store.features_path, fkey),
                                      progress=self.progress)
-            self.store.save_groups(g.method, groups)
+            self.store.save_groups(g.method, groups, tag)
             self.store.finish(st)
             self._time("grouping", t)
         self._groups = groups

@@ -11,7 +11,8 @@ Layout (a contract)::
                                       without cameras, cameras.json + images/ + views.json;
                                       for cameras without images, images/
     OUT/instance_masks/<view>_s.npy   2D masks (when made here)
-    OUT/grouping/groups.npz           instance groups (grouping_kmeans/ for k-means)
+    OUT/grouping/groups.npz           instance groups (grouping_kmeans/ for k-means;
+                                      groups_nearest.npz: LaGa's nearest-centre rule, --paper)
     OUT/grouping/features.npz         trained instance features (a resumable checkpoint)
     OUT/detections/labels.json        COCO detections of the label space
     OUT/detections/referring.json     COCO detections of the referring sentences
@@ -236,19 +237,21 @@ class RunStore:
     def grouping_dir(self, method: str) -> Path:
         return self.out / ("grouping" if method == "hdbscan" else f"grouping_{method}")
 
-    def groups_path(self, method: str) -> Path:
-        return self.grouping_dir(method) / "groups.npz"
+    def groups_path(self, method: str, tag: str = "") -> Path:
+        """``tag``: a clustering rule other than the default's keeps its own file, so runs
+        of both rules on one OUT (the defaults and --paper) do not remake each other's."""
+        return self.grouping_dir(method) / f"groups{tag}.npz"
 
     @property
     def features_path(self) -> Path:
         """Instance features do not depend on the clustering method: one checkpoint."""
         return self.out / "grouping" / "features.npz"
 
-    def save_groups(self, method: str, groups: Groups) -> None:
-        save_groups(self.groups_path(method), groups)
+    def save_groups(self, method: str, groups: Groups, tag: str = "") -> None:
+        save_groups(self.groups_path(method, tag), groups)
 
-    def load_groups(self, method: str, num_gaussians: int) -> Groups | None:
-        p = self.groups_path(method)
+    def load_groups(self, method: str, num_gaussians: int, tag: str = "") -> Groups | None:
+        p = self.groups_path(method, tag)
         try:
             return load_groups(p, num_gaussians)
         except GaussDetError as e:

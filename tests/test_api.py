@@ -134,6 +134,10 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     assert p.preset == "paper" and not p.vasd.occlusion_aware and p.vasd.repair is None
     assert p.query.referring_prior == "off" and p.query.view_neighbors == 0
     assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds
+    assert d.grouping.cluster.vote_candidates == 2 and p.grouping.cluster.vote_candidates == 1
+    assert d.grouping.file_tag == "" and p.grouping.file_tag == "_nearest"
+    votes = run_config(build_parser().parse_args([*base, "--paper", "--vote-candidates", "2"]))
+    assert votes.grouping.cluster.vote_candidates == 2 and votes.grouping.file_tag == "" and votes.vasd.repair is None
     mixed = run_config(build_parser().parse_args([*base, "--paper", "--repair", "--view-neighbors", "3"]))
     assert mixed.vasd.repair is not None and mixed.query.view_neighbors == 3 and not mixed.vasd.occlusion_aware
     off = run_config(build_parser().parse_args([*base, "--no-repair", "--significance", "isolated",
@@ -172,3 +176,15 @@ def test_repair_coherence_flag_and_a_run_json_from_before_the_guard(tmp_path):
     del d["vasd"]["repair"]["min_coherence"], d["vasd"]["repair"]["min_share"]
     (tmp_path / "run.json").write_text(json.dumps(d))
     assert RunConfig.load(tmp_path / "run.json").vasd.repair.min_coherence == 0.0
+
+
+def test_a_run_json_from_before_the_mask_votes_keeps_the_nearest_centre(tmp_path):
+    import json
+
+    from gaussdet.config import RunConfig
+
+    d = RunConfig(labels=("a",)).to_dict()
+    del d["grouping"]["cluster"]["vote_candidates"]
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    assert RunConfig.load(tmp_path / "run.json").grouping.cluster.vote_candidates == 1
+    assert RunConfig.from_dict(RunConfig(labels=("a",)).to_dict()).grouping.cluster.vote_candidates == 2

@@ -8,11 +8,12 @@ setting: ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K instead of
 ensemble), ``bbox`` (the "GaussDet + bbox" baseline), ``kmeans`` (OpenGaussian-style
 k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filter's
 ``no-filter`` and ``sigma-<f>`` (spatial sigma f times the median 16-NN distance); and
-each choice beyond the paper alone on top of it: ``occlusion-aware``, ``repair``,
-``prior-gate`` / ``prior-soft``, ``views-<M>``.
+each choice beyond the paper alone on top of it: ``votes`` (the masks choose between a
+Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate`` /
+``prior-soft``, ``views-<M>``.
 
-Each beyond-the-paper choice removed from the defaults: ``no-occlusion``, ``no-repair``,
-``no-prior``, ``no-views``. ``a+b``: both, in turn.
+Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
+``no-repair``, ``no-prior``, ``no-views``. ``a+b``: both, in turn.
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -36,10 +37,10 @@ DEFAULT_VARIANTS = ("gaussdet", "paper", "no-sbr", "topk-20", "topk-0", "bbox", 
 FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 # The synthetic benchmark's full table: the defaults, the paper and every single K of its
 # ensemble (0 = all views), each choice beyond the paper alone and removed.
-BENCHMARK_VARIANTS = ("gaussdet", "paper", "occlusion-aware", "repair", "prior-gate", "views-12", "no-occlusion",
-                      "no-repair", "no-prior", "no-views")
-PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "occlusion-aware", "repair",
-                   "prior-", "views-")
+BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
+                      "no-occlusion", "no-repair", "no-prior", "no-views")
+PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
+                   "repair", "prior-", "views-")
 
 
 def variant_config(cfg: RunConfig, name: str, kmeans_k: int = 64) -> RunConfig:
@@ -71,6 +72,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, bilateral=False))
     if name.startswith("sigma-"):
         return replace(cfg, query=replace(q, sigma_spatial_scale=float(name[6:])))
+    if name in ("votes", "no-votes"):
+        return replace(cfg, grouping=replace(g, cluster=replace(g.cluster, vote_candidates=2 if name == "votes" else 1)))
     if name == "occlusion-aware":
         return replace(cfg, vasd=replace(v, occlusion_aware=True))
     if name == "kmeans":

@@ -54,6 +54,14 @@ class GroupingConfig:
         if self.mask_side < 8:
             raise ConfigError(f"mask_side must be >= 8 pixels, got {self.mask_side}")
 
+    @property
+    def file_tag(self) -> str:
+        """What tells this rule's groups file from the default rule's ("" for it)."""
+        n = self.cluster.vote_candidates
+        if self.method != "hdbscan" or n == ClusterConfig().vote_candidates:
+            return ""
+        return "_nearest" if n == 1 else f"_candidates{n}"
+
 
 def build_groups(scene, mask_dir, cfg: GroupingConfig = GroupingConfig(), features_cache: tuple[Path, str] | None = None,
                  progress: bool = True) -> tuple[Groups, dict]:

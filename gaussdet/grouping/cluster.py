@@ -13,7 +13,18 @@ Gaussian's own (segment-normalised prefix) feature. Training only constrains wei
 ``"rendered"`` (our default) uses the Gaussian's back-projected feature, the
 blending-weighted mean over all views of the normalised rendered features of the pixels
 it contributes to. On the synthetic small scene (300 iterations) the object-level
-best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both). HDBSCAN comes from the ``hdbscan`` package, the implementation LaGa pins, and only from it:
+best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both).
+
+Which centre a Gaussian takes (``vote_candidates``, beyond LaGa, #26): the rendered feature
+field is smooth, so a Gaussian on the edge of an object (the table just around a toy
+car's base) can land nearer the object's centre than its own. With 2 (our default) its
+two nearest centres are candidates and the masks decide: the one whose clustered masks
+hold more of its blending weight over the views with masks; the nearest where neither
+holds any. 1 is the hard argmax. On the kept benchmark runs this raised LeRF-OVS /
+Ref-LeRF on all six seeds of both presets (dense 0.932 / 0.909 -> 0.940 / 0.917); with 3
+candidates a seed lost (README).
+
+HDBSCAN comes from the ``hdbscan`` package, the implementation LaGa pins, and only from it:
 scikit-learn 1.9's HDBSCAN crashed (TypeError in its epsilon search) on the cluttered
 scenes' prototypes, and results must not depend on what else is installed.
 
@@ -22,7 +33,7 @@ k-means (OpenGaussian-style): k-means on [normalised level feature, w * normalis
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import hdbscan
 import numpy as np
@@ -42,12 +53,19 @@ class ClusterConfig:
     min_cluster_size: int = 5
     epsilon: tuple[tuple[str, float], ...] = tuple(EPSILON.items())
     group_assignment: str = "rendered"  # or "feature" (LaGa)
+    vote_candidates: int = 2  # nearest centres the masks choose between (1 = hard argmax, LaGa)
 
     def __post_init__(self):
         if self.group_assignment not in ("rendered", "feature"):
             raise ConfigError(f"group_assignment must be 'rendered' or 'feature', got '{self.group_assignment}'")
         if self.min_cluster_size < 2:
             raise ConfigError(f"min_cluster_size must be >= 2, got {self.min_cluster_size}")
+        if self.vote_candidates < 1:
+            raise ConfigError(f"vote_candidates must be >= 1 (1 = the nearest centre), got {self.vote_candidates}")
+
+    def paper(self) -> "ClusterConfig":
+        """LaGa's rule: every Gaussian takes its nearest centre."""
+        return replace(self, vote_candidates=1)
 
 
 def level_views(features: torch.Tensor, weights, targets, levels: list[str], single_level: bool,
@@ -110,7 +128,8 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
                     cfg: ClusterConfig = ClusterConfig(), progress: bool = True) -> Groups:
     eps = dict(cfg.epsilon)
     out = Groups({}, meta={"method": "hdbscan", "assignment": cfg.group_assignment, "min_cluster_size": cfg.min_cluster_size,
-                           "epsilon": {lv: eps[lv] for lv in levels}, "single_level": single_level})
+                           "vote_candidates": cfg.vote_candidates, "epsilon": {lv: eps[lv] for lv in levels},
+                           "single_level": single_level})
     out.features = features.numpy().astype(np.float32)
     views, back = level_views(features, weights, targets, levels, single_level, cfg.group_assignment == "rendered",
                               progress)
@@ -130,10 +149,50 @@ def group_gaussians(features: torch.Tensor, weights, targets, levels: list[str],
         else:
             gf = level_feature(features, lv, single_level).numpy()
         name = "0" if single_level else lv
-        out.levels[name] = np.argmax(gf @ centers.T, axis=1).astype(np.int32)
+        cand = nearest_centres(gf, centers, min(cfg.vote_candidates, k))
+        if cand.shape[1] > 1:
+            votes = mask_votes(weights, targets, lv, index, labels, cand)
+            pick = np.where(votes.max(1) > 0, votes.argmax(1), 0)  # ties and no votes: the nearer
+            ids = cand[np.arange(len(cand)), pick]
+        else:
+            ids = cand[:, 0]
+        out.levels[name] = ids.astype(np.int32)
         out.centers[name] = centers.astype(np.float32)
         out.mask_to_cluster[name] = np.concatenate([index, labels[:, None]], 1).astype(np.int32)
     return out
+
+
+def nearest_centres(gf: np.ndarray, centers: np.ndarray, n: int, chunk: int = 1 << 14) -> np.ndarray:
+    """[N, n] indices of each row's ``n`` centres of highest cosine, nearest first (ties:
+    the lower index, as argmax). gf: [N, d]; centers: [K, d], both normalised. In row
+    chunks, so no [N, K] matrix is held at LeRF scale."""
+    out = np.empty((len(gf), n), np.int64)
+    for i in range(0, len(gf), chunk):
+        sim = gf[i : i + chunk] @ centers.T
+        out[i : i + chunk] = np.argmax(sim, 1)[:, None] if n == 1 else np.argsort(-sim, 1, kind="stable")[:, :n]
+    return out
+
+
+def mask_votes(weights, targets, level: str, index: np.ndarray, labels: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """[N, k] blending weight each Gaussian puts, over the views with masks, on pixels of
+    masks clustered into each of its candidate centres.
+
+    Args: weights: one ViewWeights a view; targets: a view's {level: [h*w] mask id};
+        index: [M, 2] (view, mask id) of the level's masks; labels: [M] their cluster (-1
+        noise); cand: [N, k] candidate centres per Gaussian.
+    """
+    votes = np.zeros(cand.shape, np.float64)
+    order = np.argsort(index[:, 0], kind="stable")
+    bounds = np.searchsorted(index[order, 0], np.arange(len(targets) + 1))
+    for v in range(min(len(weights), len(targets))):
+        rows = order[bounds[v] : bounds[v + 1]]
+        ids = np.asarray(targets[v][level])
+        if len(rows) == 0:
+            continue
+        lut = np.full(int(ids.max()) + 1, -1, np.int64)
+        lut[index[rows, 1]] = labels[rows]
+        weights[v].vote(np.where(ids >= 0, lut[np.maximum(ids, 0)], -1), cand, votes)
+    return votes
 
 
 def kmeans_groups(features: np.ndarray, means: np.ndarray, k: int, pos_weight: float = 0.5, level: str = "m",

@@ -169,6 +169,22 @@ class ViewWeights:
         """out += W^T F: [h*w, D] into out [N, D], on the rows this view sees; returns out."""
         return out.index_add_(0, self.cols, torch.sparse.mm(self.Wt, F.contiguous()))
 
+    def vote(self, pixel_labels: np.ndarray, candidates: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out[i, j] += sum_p W[p, i] [pixel_labels[p] == candidates[i, j]] on the
+        Gaussians this view sees. pixel_labels: [h*w] (-1 none); candidates: [N, k];
+        out: [N, k]; returns out."""
+        crow = self.Wt.crow_indices().numpy()
+        m = len(crow) - 1
+        local = np.repeat(np.arange(m), np.diff(crow))  # the seen Gaussian of each entry
+        lab = np.asarray(pixel_labels)[self.Wt.col_indices().numpy()]
+        w = self.Wt.values().numpy()
+        cols = self.cols.numpy()
+        cand = candidates[cols]
+        for j in range(cand.shape[1]):
+            hit = lab == cand[local, j]
+            out[cols, j] += np.bincount(local[hit], weights=w[hit], minlength=m)
+        return out
+
     def coverage(self) -> torch.Tensor:
         return torch.sparse.mm(self.W, torch.ones(len(self.cols), 1))[:, 0]
 

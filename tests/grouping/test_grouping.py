@@ -154,3 +154,110 @@ def test_one_render_a_view_serves_every_level():
         assert views[lv][0].shape[1] == {"s": 32, "m": 24, "l": 16}[lv] and set(views[lv][1][:, 0]) == {0, 1}
     _, none = level_views(f, W, targets, ["s"], False, rendered=False)
     assert none is None
+
+
+def _random_views(n=400, seed=0):
+    from gaussdet.grouping.features import view_weights
+    from gaussdet.io.cameras import Camera, intrinsics, look_at
+    from gaussdet.io.gaussians import GaussianModel
+    from gaussdet.render import scene_tensors
+
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    m = GaussianModel.from_activated(rng.normal(0, 0.4, (n, 3)), rng.uniform(0.03, 0.1, (n, 3)),
+                                     q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(0.2, 0.9, n),
+                                     rgb=np.full((n, 3), 0.5))
+    cams = [Camera(f"v{i}", look_at([np.sin(a) * 3, -3 * np.cos(a), 0.5], [0, 0, 0]), intrinsics(30, 30, 16, 12), 32, 24)
+            for i, a in enumerate((-0.5, 0.0, 0.5))]
+    return rng, view_weights(scene_tensors(m), cams, progress=False)
+
+
+def test_view_weights_vote_is_the_dense_product():
+    # out[i, j] += sum_p W[p, i] [label[p] == cand[i, j]], against the dense W
+    rng, W = _random_views()
+    n = W[0].shape[1]
+    cand = rng.integers(0, 5, (n, 2))
+    for w in W:
+        labels = rng.integers(-1, 5, w.shape[0])
+        dense = torch.zeros(w.shape[0], n)
+        dense[:, w.cols] = w.W.to_dense()
+        expect = np.stack([(dense.numpy() * (labels[:, None] == cand[None, :, j])).sum(0) for j in range(2)], 1)
+        got = w.vote(labels, cand, np.zeros((n, 2)))
+        np.testing.assert_allclose(got, expect, rtol=1e-5, atol=1e-6)
+        assert got[np.setdiff1d(np.arange(n), w.cols.numpy())].sum() == 0  # unseen Gaussians get nothing
+
+
+def test_nearest_centres_orders_as_argmax():
+    from gaussdet.grouping.cluster import nearest_centres
+
+    rng = np.random.default_rng(1)
+    gf = rng.normal(size=(1000, 8)).astype(np.float32)
+    c = rng.normal(size=(7, 8)).astype(np.float32)
+    c[3] = c[5]  # a tie: the lower index first, as argmax
+    sim = gf @ c.T
+    np.testing.assert_array_equal(nearest_centres(gf, c, 1, chunk=128)[:, 0], sim.argmax(1))
+    two = nearest_centres(gf, c, 2, chunk=100)
+    np.testing.assert_array_equal(two[:, 0], sim.argmax(1))
+    np.testing.assert_array_equal(sim[np.arange(1000), two[:, 1]], np.sort(sim, 1)[:, -2])
+    assert not (two[:, 1] == two[:, 0]).any()
+
+
+def test_masks_choose_between_the_two_nearest_centres():
+    # A Gaussian nearer centre A in feature but blending only into masks clustered as B goes
+    # to B with two candidates, stays with A with one; Gaussians seen in no clustered mask
+    # keep the nearest.
+    from gaussdet.grouping.cluster import mask_votes
+
+    rng, W = _random_views()
+    n = W[0].shape[1]
+    hw = W[0].shape[0]
+    targets = [{"m": np.where(np.arange(hw) < hw // 2, 0, 1)} for _ in W]  # two masks a view
+    index = np.array([[v, k] for v in range(len(W)) for k in (0, 1)])
+    labels = np.array([1, 0] * len(W))  # mask 0 -> cluster 1, mask 1 -> cluster 0
+    cand = np.tile([0, 1], (n, 1))
+    votes = mask_votes(W, targets, "m", index, labels, cand)
+    expect = np.zeros((n, 2))
+    for w, t in zip(W, targets):
+        w.vote(np.where(t["m"] == 0, 1, 0), cand, expect)
+    np.testing.assert_allclose(votes, expect)
+    # noise masks (-1) vote for nobody
+    assert mask_votes(W, targets, "m", index, np.full(len(index), -1), cand).sum() == 0
+    # fewer target views than views: only those vote
+    one = mask_votes(W, targets[:1], "m", index[:2], labels[:2], cand)
+    np.testing.assert_allclose(one, W[0].vote(np.where(targets[0]["m"] == 0, 1, 0), cand, np.zeros((n, 2))))
+
+
+def test_group_gaussians_one_candidate_is_the_nearest_centre(scene_masks):
+    from gaussdet.grouping.build import prepare_targets
+    from gaussdet.grouping.cluster import group_gaussians, level_views
+    from gaussdet.grouping.features import view_weights
+    from gaussdet.render import scene_tensors
+
+    s = load_scene(scene_masks)
+    ms = load_masks(scene_masks / "masks", s.cameras, max_side=60)
+    cams = [c.scaled(ms.width / c.width) for c in s.cameras]
+    W = view_weights(scene_tensors(s.gaussians), cams, progress=False)
+    # features that cluster: one random direction per object (and one for the rest), plus noise
+    gt = np.load(scene_masks / "gt" / "gaussians.npz")["instance_ids"]
+    gen = torch.Generator().manual_seed(3)
+    f = torch.randn(int(gt.max()) + 2, 32, generator=gen)[torch.as_tensor(gt + 1)]
+    f = f + 0.3 * torch.randn(f.shape, generator=gen)
+    tg, lv = prepare_targets(ms, s.cameras, FeatureConfig(), dedup=False)
+    near = group_gaussians(f, W, tg, lv, False, ClusterConfig(vote_candidates=1), progress=False)
+    voted = group_gaussians(f, W, tg, lv, False, ClusterConfig(), progress=False)
+    _, back = level_views(f, W, tg, lv, False)
+    moves = 0
+    for level in lv:
+        gf = back[level].numpy()
+        np.testing.assert_array_equal(near.levels[level], np.argmax(gf @ near.centers[level].T, 1))
+        np.testing.assert_array_equal(voted.centers[level], near.centers[level])
+        sim = gf @ near.centers[level].T
+        second = np.sort(sim, 1)[:, -2] if sim.shape[1] > 1 else sim[:, 0]
+        moved = voted.levels[level] != near.levels[level]
+        moves += int(moved.sum())
+        # a Gaussian only ever moves to its second-nearest centre
+        np.testing.assert_array_equal(sim[np.flatnonzero(moved), voted.levels[level][moved]], second[moved])
+    assert moves > 0  # the masks did overrule the features somewhere
+    assert near.meta["vote_candidates"] == 1 and voted.meta["vote_candidates"] == 2
+    with pytest.raises(Exception, match="vote_candidates"):
+        ClusterConfig(vote_candidates=0)
