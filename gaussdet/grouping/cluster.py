@@ -18,11 +18,13 @@ best-match IoU rose from 0.63 to 0.94 (benchmarks/grouping.py reports both).
 Which centre a Gaussian takes (``vote_candidates``, beyond LaGa, #26): the rendered feature
 field is smooth, so a Gaussian on the edge of an object (the table just around a toy
 car's base) can land nearer the object's centre than its own. With 2 (our default) its
-two nearest centres are candidates and the masks decide: the one whose clustered masks
-hold more of its blending weight over the views with masks; the nearest where neither
-holds any. 1 is the hard argmax. On the kept benchmark runs this raised LeRF-OVS /
-Ref-LeRF on all six seeds of both presets (dense 0.932 / 0.909 -> 0.940 / 0.917); with 3
-candidates a seed lost (README).
+two nearest centres are candidates and the masks decide, as the paper's VASD reads labels
+under projected centres: over the views with masks, each votes for the candidate whose
+clustered mask lies under the Gaussian's projected centre, weighted by the Gaussian's
+blending weight in that view (an occluded Gaussian, whose centre falls on the occluder's
+mask, weighs little); the nearest wins ties and where neither gets a vote. 1 is the hard
+argmax. Votes from the whole footprint instead of the centre moved objects' edge
+Gaussians onto the table, a ring of lost pixels on the demo scene (README).
 
 HDBSCAN comes from the ``hdbscan`` package, the implementation LaGa pins, and only from it:
 scikit-learn 1.9's HDBSCAN crashed (TypeError in its epsilon search) on the cluttered
@@ -174,8 +176,9 @@ def nearest_centres(gf: np.ndarray, centers: np.ndarray, n: int, chunk: int = 1 
 
 
 def mask_votes(weights, targets, level: str, index: np.ndarray, labels: np.ndarray, cand: np.ndarray) -> np.ndarray:
-    """[N, k] blending weight each Gaussian puts, over the views with masks, on pixels of
-    masks clustered into each of its candidate centres.
+    """[N, k] votes of each Gaussian for each of its candidate centres over the views with
+    masks: its blending weight in each view whose mask under its projected centre is
+    clustered into that candidate (:meth:`ViewWeights.vote`).
 
     Args: weights: one ViewWeights a view; targets: a view's {level: [h*w] mask id};
         index: [M, 2] (view, mask id) of the level's masks; labels: [M] their cluster (-1

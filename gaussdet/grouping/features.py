@@ -144,7 +144,9 @@ class ViewWeights:
     its transpose (the backward pass of ``W_c @ f`` is one more sparse matmul). Every
     product is the full W's, entry for entry in the same order."""
 
-    def __init__(self, W: torch.Tensor):
+    def __init__(self, W: torch.Tensor, centres: np.ndarray | None = None):
+        """centres: [N] pixel index (y * w + x) of each Gaussian's projected centre, -1
+        outside the image (for :meth:`vote`; None without)."""
         W = W.coalesce()
         self.shape = W.shape
         rows, cols = (a.numpy() for a in W.indices())
@@ -156,6 +158,8 @@ class ViewWeights:
         self.W = torch.sparse_csr_tensor(t(crow), t(local), vals, (W.shape[0], m), check_invariants=False)
         self.Wt = torch.sparse_csr_tensor(t(tcrow), t(trows), vals[t(perm)], (m, W.shape[0]), check_invariants=False)
         self.nnz = vals.numel()
+        self.centres = None if centres is None else np.asarray(centres, np.int64)[present]
+        self._seen_weight = None
 
     def render(self, f: torch.Tensor) -> torch.Tensor:
         """[N, D] -> [h*w, D], differentiable in f."""
@@ -170,19 +174,18 @@ class ViewWeights:
         return out.index_add_(0, self.cols, torch.sparse.mm(self.Wt, F.contiguous()))
 
     def vote(self, pixel_labels: np.ndarray, candidates: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """out[i, j] += sum_p W[p, i] [pixel_labels[p] == candidates[i, j]] on the
-        Gaussians this view sees. pixel_labels: [h*w] (-1 none); candidates: [N, k];
-        out: [N, k]; returns out."""
-        crow = self.Wt.crow_indices().numpy()
-        m = len(crow) - 1
-        local = np.repeat(np.arange(m), np.diff(crow))  # the seen Gaussian of each entry
-        lab = np.asarray(pixel_labels)[self.Wt.col_indices().numpy()]
-        w = self.Wt.values().numpy()
+        """out[i, j] += w_i [pixel_labels[c_i] == candidates[i, j]] on the Gaussians this
+        view sees, w_i its blending weight summed over the view's pixels and c_i the pixel
+        of its projected centre (none outside the image). pixel_labels: [h*w] (-1 none);
+        candidates: [N, k]; out: [N, k]; returns out."""
+        if self.centres is None:
+            raise ValueError("these view weights were built without the Gaussians' centres (view_weights gives them)")
+        if self._seen_weight is None:
+            self._seen_weight = torch.sparse.mm(self.Wt, torch.ones(self.shape[0], 1, dtype=self.Wt.dtype))[:, 0].numpy()
+        c = self.centres
+        lab = np.where(c >= 0, np.asarray(pixel_labels)[np.maximum(c, 0)], -1)
         cols = self.cols.numpy()
-        cand = candidates[cols]
-        for j in range(cand.shape[1]):
-            hit = lab == cand[local, j]
-            out[cols, j] += np.bincount(local[hit], weights=w[hit], minlength=m)
+        out[cols] += np.where(lab[:, None] == candidates[cols], self._seen_weight[:, None].astype(np.float64), 0.0)
         return out
 
     def coverage(self) -> torch.Tensor:
@@ -322,15 +325,30 @@ def _adam_rows(f, m, v, last, rows, grad, t, has_grad, lr, b1, b2, eps, bc1, sbc
 
 
 def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -> list[ViewWeights]:
-    """Sparse blending weights of each (mask-resolution) camera."""
+    """Sparse blending weights of each (mask-resolution) camera, with each Gaussian's
+    centre pixel there."""
 
     out = []
+    means = st.means.detach().cpu().numpy().astype(np.float64)
     for cam in tqdm(cameras, desc="grouping: view weights", unit="view", disable=not progress):
         vm, K = camera_tensors(cam)
         W = pixel_weights(st.means, st.quats, st.scales, st.opacities, vm, K, cam.width, cam.height,
                           min_weight=min_weight)
-        out.append(ViewWeights(W))
+        out.append(ViewWeights(W, centre_pixels(cam, means)))
     return out
+
+
+def centre_pixels(cam, means: np.ndarray) -> np.ndarray:
+    """[N] pixel index (y * width + x) of each centre's projection (floored, as the
+    view statistics' centres), -1 behind the camera or outside the image. means: [N, 3]."""
+    x = means @ cam.viewmat[:3, :3].T + cam.viewmat[:3, 3]
+    z = x[:, 2]
+    front = z > 1e-9
+    uv = x @ np.asarray(cam.K, np.float64).T
+    zs = np.where(front, z, 1.0)
+    u, v = np.floor(uv[:, 0] / zs), np.floor(uv[:, 1] / zs)
+    ok = front & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    return np.where(ok, v * cam.width + u, -1).astype(np.int64)
 
 
 def _level_masks(seg: np.ndarray, layer: int, min_px: int) -> np.ndarray:

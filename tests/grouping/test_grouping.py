@@ -172,8 +172,8 @@ def _random_views(n=400, seed=0):
     return rng, view_weights(scene_tensors(m), cams, progress=False)
 
 
-def test_view_weights_vote_is_the_dense_product():
-    # out[i, j] += sum_p W[p, i] [label[p] == cand[i, j]], against the dense W
+def test_view_weights_vote_reads_the_label_under_each_centre():
+    # out[i, j] += (sum_p W[p, i]) [label[centre_i] == cand[i, j]], against the dense W
     rng, W = _random_views()
     n = W[0].shape[1]
     cand = rng.integers(0, 5, (n, 2))
@@ -181,10 +181,41 @@ def test_view_weights_vote_is_the_dense_product():
         labels = rng.integers(-1, 5, w.shape[0])
         dense = torch.zeros(w.shape[0], n)
         dense[:, w.cols] = w.W.to_dense()
-        expect = np.stack([(dense.numpy() * (labels[:, None] == cand[None, :, j])).sum(0) for j in range(2)], 1)
+        centre = np.full(n, -1)
+        centre[w.cols.numpy()] = w.centres
+        lab = np.where(centre >= 0, labels[np.maximum(centre, 0)], -1)
+        expect = dense.sum(0).numpy()[:, None] * (lab[:, None] == cand)
         got = w.vote(labels, cand, np.zeros((n, 2)))
         np.testing.assert_allclose(got, expect, rtol=1e-5, atol=1e-6)
         assert got[np.setdiff1d(np.arange(n), w.cols.numpy())].sum() == 0  # unseen Gaussians get nothing
+    from gaussdet.grouping.features import ViewWeights
+
+    with pytest.raises(ValueError, match="centres"):
+        ViewWeights(W[0].W.to_sparse_coo().coalesce()).vote(labels, cand, np.zeros((n, 2)))
+
+
+def test_centre_pixels_are_the_renderers_floored_centres():
+    from gaussdet.grouping.features import centre_pixels
+    from gaussdet.io.cameras import Camera, intrinsics, look_at
+    from gaussdet.io.gaussians import GaussianModel
+    from gaussdet.render import render_view, scene_tensors
+
+    rng = np.random.default_rng(4)
+    n = 300
+    q = rng.normal(size=(n, 4))
+    m = GaussianModel.from_activated(rng.normal(0, 1.0, (n, 3)), rng.uniform(0.03, 0.1, (n, 3)),
+                                     q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(0.2, 0.9, n),
+                                     rgb=np.full((n, 3), 0.5))
+    cam = Camera("v", look_at([0.3, -2.5, 0.8], [0, 0, 0]), intrinsics(40, 40, 24, 16), 48, 32)
+    r = render_view(scene_tensors(m), cam)
+    m2 = r.means2d.numpy().astype(np.float64)
+    inside = (m2[:, 0] >= 0) & (m2[:, 0] < 48) & (m2[:, 1] >= 0) & (m2[:, 1] < 32) & (r.radii.numpy()[:, 0] > 0)
+    c = centre_pixels(cam, m.means.astype(np.float64))
+    expect = np.floor(m2[:, 1]) * 48 + np.floor(m2[:, 0])
+    near_edge = (np.abs(m2 - np.round(m2)) < 1e-4).any(1)  # float32 against float64 at a pixel border
+    ok = inside & ~near_edge
+    assert ok.sum() > 50 and (c[ok] == expect[ok]).all()
+    assert (c[(r.radii.numpy()[:, 0] > 0) & ~inside & ~near_edge] == -1).all()
 
 
 def test_nearest_centres_orders_as_argmax():
