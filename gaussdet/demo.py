@@ -130,7 +130,8 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
           "measure GaussDet's 3D lifting on synthetic data, not a real detector on real scenes.", "",
           "## Segmentation quality", "",
           "**Defaults and the paper.** GaussDet's defaults are the best setting measured on the project's "
-          "benchmarks, beyond the paper: occlusion-aware significance, instance groups repaired from their "
+          "benchmarks, beyond the paper: each Gaussian's group chosen from its two nearest cluster centres by "
+          "the masks under its projected centre, occlusion-aware significance, instance groups repaired from their "
           "Gaussians' label votes, a referring sentence's groups gated by its head category's label score, and "
           "view-dependent sentences ('the leftmost mug') answered in each view from the views around it. "
           "'the paper's setting (--paper)' is the paper exactly; its ablations (no SBR, single K, bbox, k-means) "
