@@ -189,9 +189,9 @@ def mask_votes(weights, targets, level: str, index: np.ndarray, labels: np.ndarr
     bounds = np.searchsorted(index[order, 0], np.arange(len(targets) + 1))
     for v in range(min(len(weights), len(targets))):
         rows = order[bounds[v] : bounds[v + 1]]
-        ids = np.asarray(targets[v][level])
         if len(rows) == 0:
             continue
+        ids = np.asarray(targets[v][level])
         lut = np.full(int(ids.max()) + 1, -1, np.int64)
         lut[index[rows, 1]] = labels[rows]
         weights[v].vote(np.where(ids >= 0, lut[np.maximum(ids, 0)], -1), cand, votes)

@@ -341,14 +341,9 @@ def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -
 def centre_pixels(cam, means: np.ndarray) -> np.ndarray:
     """[N] pixel index (y * width + x) of each centre's projection (floored, as the
     view statistics' centres), -1 behind the camera or outside the image. means: [N, 3]."""
-    x = means @ cam.viewmat[:3, :3].T + cam.viewmat[:3, 3]
-    z = x[:, 2]
-    front = z > 1e-9
-    uv = x @ np.asarray(cam.K, np.float64).T
-    zs = np.where(front, z, 1.0)
-    u, v = np.floor(uv[:, 0] / zs), np.floor(uv[:, 1] / zs)
-    ok = front & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
-    return np.where(ok, v * cam.width + u, -1).astype(np.int64)
+    uv, inside = cam.project(means)
+    u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+    return np.where(inside, v * cam.width + u, -1).astype(np.int64)
 
 
 def _level_masks(seg: np.ndarray, layer: int, min_px: int) -> np.ndarray:

@@ -53,6 +53,16 @@ class Camera:
         R, t = self.viewmat[:3, :3], self.viewmat[:3, 3]
         return -R.T @ t
 
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[N, 2] pixel coordinates of world ``points`` [N, 3] (pinhole, as the renderer's
+        ``means2d``) and [N] whether each lies in front of the camera and inside the image."""
+        pc = points @ self.viewmat[:3, :3].T + self.viewmat[:3, 3]
+        z = pc[:, 2]
+        front = z > 1e-6
+        uv = pc[:, :2] / np.where(front, z, 1)[:, None] * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+        return uv, inside
+
     def scaled(self, factor: float) -> "Camera":
         """The same camera at ``factor`` times the resolution (0.25 = quarter size)."""
         w = max(1, int(round(self.width * factor)))

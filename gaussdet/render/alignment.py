@@ -36,10 +36,7 @@ def alignment_check(scene, n_views: int = 4, min_views: int = 3) -> dict:
     P = g.means[sample].astype(np.float64)
     counts = np.zeros(len(sample), int)
     for c in cams:
-        pc = P @ c.viewmat[:3, :3].T + c.viewmat[:3, 3]
-        z = pc[:, 2]
-        uv = pc[:, :2] / np.where(z > 1e-6, z, 1)[:, None] * [c.K[0, 0], c.K[1, 1]] + [c.K[0, 2], c.K[1, 2]]
-        counts += (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+        counts += c.project(P)[1]
     out["projected"] = float((counts >= min(min_views, len(cams))).mean())
     st = scene_tensors(g)
     covs, corr = [], []
