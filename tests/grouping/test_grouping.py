@@ -128,22 +128,11 @@ def test_one_render_a_view_serves_every_level():
     # All levels at once give each level's prototypes and back-projected features as if
     # it were computed alone (a level reads a prefix of the same rendered features).
     from gaussdet.grouping.cluster import level_views
-    from gaussdet.grouping.features import view_weights
-    from gaussdet.io.cameras import Camera, intrinsics, look_at
-    from gaussdet.io.gaussians import GaussianModel
-    from gaussdet.render import scene_tensors
 
-    rng = np.random.default_rng(0)
     n = 400
-    q = rng.normal(size=(n, 4))
-    m = GaussianModel.from_activated(rng.normal(0, 0.4, (n, 3)), rng.uniform(0.03, 0.1, (n, 3)),
-                                     q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(0.2, 0.9, n),
-                                     rgb=np.full((n, 3), 0.5))
-    cams = [Camera(f"v{i}", look_at([np.sin(a) * 3, -3 * np.cos(a), 0.5], [0, 0, 0]), intrinsics(30, 30, 16, 12), 32, 24)
-            for i, a in enumerate((-0.5, 0.0, 0.5))]
-    W = view_weights(scene_tensors(m), cams, progress=False)
+    rng, W = _random_views(n)
     targets = [{lv: np.where(rng.random(32 * 24) < 0.2, -1, rng.integers(0, 6, 32 * 24)) for lv in "sml"}
-               for _ in cams[:2]]  # fewer target views than views: the last only back-projects
+               for _ in W[:2]]  # fewer target views than views: the last only back-projects
     f = torch.randn(n, 32, generator=torch.Generator().manual_seed(0))
     views, back = level_views(f, W, targets, list("sml"), False)
     for lv in "sml":
