@@ -470,6 +470,8 @@ def run_config(args) -> RunConfig:
         q = replace(q, referring_prior=args.referring_prior)
     if args.view_neighbors is not None:
         q = replace(q, view_neighbors=args.view_neighbors)
+    if args.view_transfer is not None:
+        q = replace(q, view_transfer=args.view_transfer)
     return replace(cfg, vasd=v, query=q)
 
 
@@ -687,6 +689,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view-neighbors", type=int,
                    help="answer view-dependent sentences ('the leftmost mug') in each view from this many nearest "
                         "views (default: 12; 0 with --paper: one 3D answer)")
+    p.add_argument("--view-transfer", action=argparse.BooleanOptionalAction, default=None,
+                   help="carry each near view's answer to a view-dependent sentence to the view asked by its rank "
+                        "among the head category's groups, left to right (default: on; off with --paper)")
     p.add_argument("--score-norm", default="max", choices=["max", "sum"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, help="CPU threads (default: one per core); the same inputs, seed and "

@@ -217,6 +217,9 @@ class RunConfig:
             if isinstance(grp, dict) and isinstance(grp.get("cluster"), dict):
                 # written before the masks chose between centres: keep what it ran (the nearest)
                 grp["cluster"] = {"vote_candidates": 1, **grp["cluster"]}
+            if isinstance(d.get("query"), dict):
+                # written before view-dependent votes were carried by rank: keep what it ran
+                d["query"] = {"view_transfer": False, **d["query"]}
             if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
                 if isinstance(d.get("vasd"), dict):
                     d["vasd"] = {"repair": None, **d["vasd"]}

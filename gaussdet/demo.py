@@ -133,7 +133,8 @@ def write_report(out: Path, pipe: Pipeline, res, table, timings, gt, preset, see
           "benchmarks, beyond the paper: each Gaussian's group chosen from its two nearest cluster centres by "
           "the masks under its projected centre, occlusion-aware significance, instance groups repaired from their "
           "Gaussians' label votes, a referring sentence's groups gated by its head category's label score, and "
-          "view-dependent sentences ('the leftmost mug') answered in each view from the views around it. "
+          "view-dependent sentences ('the leftmost mug') answered in each view from the views around it, each of "
+          "whose answers is carried to the view by its rank among the head category's groups, left to right. "
           "'the paper's setting (--paper)' is the paper exactly; its ablations (no SBR, single K, bbox, k-means) "
           "depart from that setting, as in the paper.", "",
           "**SBR** (Semantic Background Regulariser, paper section 6.2) keeps the detector's background votes in "

@@ -37,8 +37,9 @@ from gaussdet.io.scene import Scene, open_scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
 from gaussdet.query.knn import NeighborIndex
-from gaussdet.query.referring import head_category, view_dependent
+from gaussdet.query.referring import head_category, view_dependent, viewer_axis
 from gaussdet.query.score import QueryResult, category_prior, score_query
+from gaussdet.query.viewpoint import group_centres, transfer_votes, view_order
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors
 from gaussdet.store import RunStore, array_digest, digest
@@ -144,6 +145,9 @@ class Pipeline:
         self._stats: tuple[Groups, dict[str, ViewStats]] | None = None
         self._repaired: tuple[dict, dict[str, ViewStats]] | None = None
         self._sentence_vasd: dict[str, dict[str, VASD]] = {}
+        self._output_visibility: dict[tuple, dict[str, np.ndarray]] = {}
+        self._centres: dict[tuple, np.ndarray] = {}
+        self._label_votes: np.ndarray | None = None
         self._model_scene: Scene | None = None
         self.scene = self._with_views(scene)
         self.check()
@@ -624,18 +628,79 @@ class Pipeline:
     def view_answer(self, text: str, view: str | Camera) -> QueryResult:
         """A view-dependent sentence as seen from ``view``: its VASD from the votes of the
         ``config.query.view_neighbors`` views nearest ``view`` (camera position and
-        direction; the view itself first), all of them counted (beyond the paper)."""
+        direction; the view itself first), all of them counted, each carried to ``view`` by
+        the rank of the group it names among the head category's groups where the sentence
+        ranks left-right or near-far (``config.query.view_transfer``); beyond the paper."""
         m = self.config.query.view_neighbors
         if text not in self._sentence_vasd:
             self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
         cam = view if isinstance(view, Camera) else self.scene.camera(view)
         near = nearest_views(self.model_scene.cameras, cam, m)  # rows of the model views
         vcfg = self.config.vasd
+        prior = self.referring_prior(text)
+        qcfg = self.config.query
+        head, axis = head_category(text, self.config.labels), viewer_axis(text)
+        transfer = qcfg.view_transfer and head is not None and axis is not None
+        if transfer:  # the head category's groups, as the gate of the referring prior has them
+            col = 1 + list(self.config.labels).index(head)
+            gate_cfg = replace(qcfg, referring_prior="gate")
+            gates = {lv: category_prior(v.distribution(qcfg.topk), col, gate_cfg) > 0
+                     for lv, v in self.label_vasd().items()}
         local = {}
         for lv, v in self._sentence_vasd[text].items():
-            d = aggregate(v.votes[near], self.vasd_stats()[lv].visibility[near], (0,), vcfg.sbr)
-            local[lv] = VASD(lv, v.prompts, (0,), d, d[0], v.votes[near])
-        return self.score(text, local, 1, allow_empty=True, prior=self.referring_prior(text))
+            votes = v.votes[near]
+            if transfer:
+                votes = self._transferred(lv, votes, near, cam, gates[lv], axis, col)
+            d = aggregate(votes, self.vasd_stats()[lv].visibility[near], (0,), vcfg.sbr)
+            local[lv] = VASD(lv, v.prompts, (0,), d, d[0], votes)
+        return self.score(text, local, 1, allow_empty=True, prior=prior)
+
+    def _transferred(self, lv: str, votes: np.ndarray, near: np.ndarray, cam: Camera, gate: np.ndarray,
+                     axis: str, col: int) -> np.ndarray:
+        """A view-dependent sentence's votes of the ``near`` model views carried to ``cam``
+        by rank along ``axis`` among the groups of ``gate`` ([G] bool: the head category's,
+        label column ``col``; :func:`gaussdet.query.viewpoint.transfer_votes`)."""
+        stats = self.vasd_stats()[lv]
+        centres = self._category_centres(lv, col)
+
+        def candidates(vis: np.ndarray, view: Camera):
+            c = np.nonzero(gate & (vis >= VISIBLE_SHARE))[0]
+            return c, view_order(view, centres[c], axis)
+
+        cams = self.model_scene.cameras
+        near_c = [candidates(stats.visibility[r], cams[r]) for r in near]
+        return transfer_votes(votes, near_c, candidates(self.output_visibility(cam)[lv], cam))
+
+    def _category_centres(self, lv: str, col: int) -> np.ndarray:
+        """[G, 3] where each group of level ``lv`` stands, for ranking it across a view: the
+        mean position of its Gaussians whose label-map votes (summed over the model views) go
+        most to column ``col``, the category ranked. A group also holds the table round an
+        object's base, which pulls its plain mean off the object; a group with no such
+        Gaussian keeps its plain mean."""
+        key = (lv, col)
+        if key not in self._centres:
+            stats = self.vasd_stats()
+            if self._label_votes is None:  # the same for every level: a Gaussian's votes do not depend on its group
+                first = next(iter(stats.values()))
+                self._label_votes = gaussian_votes(first, self.detections("labels", self.config.labels))
+            votes, means = self._label_votes, self.scene.gaussians.means
+            ids, G = stats[lv].group_ids, stats[lv].num_groups
+            own = (votes.argmax(1) == col) & (votes.sum(1) > 0) & (ids >= 0)
+            has = np.bincount(ids[own], minlength=G) > 0
+            self._centres[key] = np.where(has[:, None], group_centres(means, np.where(own, ids, -1), G),
+                                          group_centres(means, ids, G))
+        return self._centres[key]
+
+    def output_visibility(self, cam: Camera) -> dict[str, np.ndarray]:
+        """Level -> [G] share of each group's Gaussians valid in ``cam`` (as a model view's
+        ``visibility``), from one render there, kept for the run."""
+        key = (cam.name, cam.width, cam.height, cam.viewmat.tobytes())
+        if key not in self._output_visibility:
+            stats = self.vasd_stats()
+            one = compute_levels_view_stats(self.scene_tensors, [cam], {lv: s.group_ids for lv, s in stats.items()},
+                                            self.config.vasd, progress=False)
+            self._output_visibility[key] = {lv: s.visibility[0] for lv, s in one.items()}
+        return self._output_visibility[key]
 
     def is_view_dependent(self, text: str) -> bool:
         """Whether ``text``'s masks are answered per view (see :meth:`view_answer`)."""
@@ -825,6 +890,11 @@ def _as_groups(groups, n: int) -> Groups:
     if g.num_gaussians != n:
         raise GaussDetError(f"groups cover {g.num_gaussians} Gaussians but the scene has {n}")
     return g
+
+
+# A group counts among a view's candidates for a view-dependent sentence when this share of
+# its Gaussians is valid there (the view statistics' filters).
+VISIBLE_SHARE = 0.1
 
 
 def nearest_views(cameras, cam, m: int) -> np.ndarray:

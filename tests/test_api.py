@@ -129,10 +129,11 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     base = ["run", "scene", "--out", "o", "--labels", "a;b"]
     d = run_config(build_parser().parse_args(base))
     assert d.preset == "default" and d.vasd.occlusion_aware and d.vasd.repair is not None
-    assert d.query.referring_prior == "gate" and d.query.view_neighbors == 12
+    assert d.query.referring_prior == "gate" and d.query.view_neighbors == 12 and d.query.view_transfer
     p = run_config(build_parser().parse_args([*base, "--paper"]))
     assert p.preset == "paper" and not p.vasd.occlusion_aware and p.vasd.repair is None
-    assert p.query.referring_prior == "off" and p.query.view_neighbors == 0
+    assert p.query.referring_prior == "off" and p.query.view_neighbors == 0 and not p.query.view_transfer
+    assert not run_config(build_parser().parse_args([*base, "--no-view-transfer"])).query.view_transfer
     assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds
     assert d.grouping.cluster.vote_candidates == 2 and p.grouping.cluster.vote_candidates == 1
     assert d.grouping.file_tag == "" and p.grouping.file_tag == "_nearest"
@@ -158,6 +159,19 @@ def test_a_run_json_from_before_the_presets_keeps_what_it_ran(tmp_path):
     (tmp_path / "run.json").write_text(json.dumps(d))
     c = RunConfig.load(tmp_path / "run.json")
     assert c.vasd.repair is None and c.query.referring_prior == "off" and c.query.view_neighbors == 0
+
+
+def test_a_run_json_from_before_the_view_transfer_keeps_what_it_ran(tmp_path):
+    import json
+
+    from gaussdet.config import RunConfig
+
+    d = RunConfig(labels=("a",)).to_dict()
+    assert d["query"]["view_transfer"] is True
+    del d["query"]["view_transfer"]
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    c = RunConfig.load(tmp_path / "run.json")
+    assert not c.query.view_transfer and c.query.view_neighbors == 12
 
 
 def test_repair_coherence_flag_and_a_run_json_from_before_the_guard(tmp_path):

@@ -13,7 +13,8 @@ Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate``
 ``prior-soft``, ``views-<M>``.
 
 Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
-``no-repair``, ``no-prior``, ``no-views``. ``a+b``: both, in turn.
+``no-repair``, ``no-prior``, ``no-views``, ``no-transfer`` (view-dependent votes from the near
+views as they are, not carried by rank; ``transfer`` turns it back on in a run that had it off). ``a+b``: both, in turn.
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -38,7 +39,7 @@ FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 # The synthetic benchmark's full table: the defaults, the paper and every single K of its
 # ensemble (0 = all views), each choice beyond the paper alone and removed.
 BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
-                      "no-occlusion", "no-repair", "no-prior", "no-views")
+                      "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
 PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
                    "repair", "prior-", "views-")
 
@@ -92,6 +93,10 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, referring_prior="off"))
     if name == "no-views":
         return replace(cfg, query=replace(q, view_neighbors=0))
+    if name == "transfer":
+        return replace(cfg, query=replace(q, view_transfer=True))
+    if name == "no-transfer":
+        return replace(cfg, query=replace(q, view_transfer=False))
     raise GaussDetError(f"unknown ablation variant '{name}'")
 
 

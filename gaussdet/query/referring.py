@@ -11,6 +11,9 @@ answered without a prior, zero-shot as ever.
 ``view_dependent``: whether it names a direction relative to the viewer ("the leftmost
 mug", "the cup on the right", "the box in front"): such a sentence picks different
 objects from different viewpoints, so a view's answer comes from the views around it.
+``viewer_axis``: which order across the view such a sentence ranks by: ``"x"`` for left and
+right, ``"depth"`` for front, behind, nearest and farthest (None when it names neither, or
+both); :mod:`gaussdet.query.viewpoint` carries a near view's answer by that rank.
 """
 
 from __future__ import annotations
@@ -43,3 +46,14 @@ _VIEWER_WORDS = re.compile(r"\b(left|right|leftmost|rightmost|front|behind|neare
 
 def view_dependent(sentence: str) -> bool:
     return _VIEWER_WORDS.search(sentence) is not None
+
+
+_X_WORDS = re.compile(r"\b(left|right|leftmost|rightmost)\b", re.IGNORECASE)
+_DEPTH_WORDS = re.compile(r"\b(front|behind|nearest|closest|farthest|furthest)\b", re.IGNORECASE)
+
+
+def viewer_axis(sentence: str) -> str | None:
+    x, depth = _X_WORDS.search(sentence) is not None, _DEPTH_WORDS.search(sentence) is not None
+    if x == depth:
+        return None
+    return "x" if x else "depth"

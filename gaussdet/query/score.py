@@ -41,6 +41,9 @@ class QueryConfig:
     # A view-dependent sentence ("the leftmost mug") answered in each output view from the
     # view_neighbors views nearest it (beyond the paper; 0 = off, one 3D answer for all).
     view_neighbors: int = 12
+    # ... with each near view's votes carried to the output view by the rank of the group
+    # it names among the head category's (query/viewpoint.py; beyond the paper).
+    view_transfer: bool = True
 
     def __post_init__(self):
         if self.score_norm not in ("max", "sum"):
@@ -54,7 +57,7 @@ class QueryConfig:
 
     def paper(self) -> "QueryConfig":
         """The paper's choices: referring expressions without a prior, one 3D answer each."""
-        return replace(self, referring_prior="off", view_neighbors=0)
+        return replace(self, referring_prior="off", view_neighbors=0, view_transfer=False)
 
 
 @dataclass
