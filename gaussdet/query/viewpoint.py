@@ -6,10 +6,11 @@ those stand far off (a budget of few model views, a novel view), their leftmost 
 not the output view's. The detections say which *rank* the sentence names, not only
 which group: in each near view the referent is the candidate it voted for, and its place
 among the candidates ordered left to right (or right to left, whichever is nearer an
-end) is what carries to another view. Candidates are the groups of the sentence's head
-category (the referring prior) that a view sees, each placed where its Gaussians of that
-category stand (the pipeline's ``_category_centres``). Nothing here reads the sentence's
-words: the rank is learnt from where the detector put it. Beyond the paper.
+end; near to far for "front", "nearest", "behind": ``referring.viewer_axis``) is what
+carries to another view. Candidates are the groups of the sentence's head category (the
+referring prior's gate) that a view sees, each placed where its Gaussians of that
+category stand (the pipeline's ``_category_centres``). The words choose only the axis;
+the rank is learnt from where the detector put its box. Beyond the paper.
 """
 
 from __future__ import annotations
