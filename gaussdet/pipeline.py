@@ -147,7 +147,7 @@ class Pipeline:
         self._sentence_vasd: dict[str, dict[str, VASD]] = {}
         self._output_visibility: dict[tuple, dict[str, np.ndarray]] = {}
         self._centres: dict[tuple, np.ndarray] = {}
-        self._label_votes: np.ndarray | None = None
+        self._label_votes: dict[str, np.ndarray] = {}
         self._model_scene: Scene | None = None
         self.scene = self._with_views(scene)
         self.check()
@@ -679,12 +679,11 @@ class Pipeline:
         Gaussian keeps its plain mean."""
         key = (lv, col)
         if key not in self._centres:
-            stats = self.vasd_stats()
-            if self._label_votes is None:  # the same for every level: a Gaussian's votes do not depend on its group
-                first = next(iter(stats.values()))
-                self._label_votes = gaussian_votes(first, self.detections("labels", self.config.labels))
-            votes, means = self._label_votes, self.scene.gaussians.means
-            ids, G = stats[lv].group_ids, stats[lv].num_groups
+            stats = self.vasd_stats()[lv]
+            if lv not in self._label_votes:  # per level: only a grouped Gaussian has votes
+                self._label_votes[lv] = gaussian_votes(stats, self.detections("labels", self.config.labels))
+            votes, means = self._label_votes[lv], self.scene.gaussians.means
+            ids, G = stats.group_ids, stats.num_groups
             own = (votes.argmax(1) == col) & (votes.sum(1) > 0) & (ids >= 0)
             has = np.bincount(ids[own], minlength=G) > 0
             self._centres[key] = np.where(has[:, None], group_centres(means, np.where(own, ids, -1), G),

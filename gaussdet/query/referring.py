@@ -40,20 +40,23 @@ def head_category(sentence: str, labels) -> str | None:
     return head
 
 
-_VIEWER_WORDS = re.compile(r"\b(left|right|leftmost|rightmost|front|behind|nearest|closest|farthest|furthest)\b",
-                           re.IGNORECASE)
+_X_WORDS = ("left", "right", "leftmost", "rightmost")
+_DEPTH_WORDS = ("front", "behind", "nearest", "closest", "farthest", "furthest")
+
+
+def _words(words) -> re.Pattern:
+    return re.compile(r"\b(" + "|".join(words) + r")\b", re.IGNORECASE)
+
+
+_VIEWER_WORDS, _X, _DEPTH = _words(_X_WORDS + _DEPTH_WORDS), _words(_X_WORDS), _words(_DEPTH_WORDS)
 
 
 def view_dependent(sentence: str) -> bool:
     return _VIEWER_WORDS.search(sentence) is not None
 
 
-_X_WORDS = re.compile(r"\b(left|right|leftmost|rightmost)\b", re.IGNORECASE)
-_DEPTH_WORDS = re.compile(r"\b(front|behind|nearest|closest|farthest|furthest)\b", re.IGNORECASE)
-
-
 def viewer_axis(sentence: str) -> str | None:
-    x, depth = _X_WORDS.search(sentence) is not None, _DEPTH_WORDS.search(sentence) is not None
+    x, depth = _X.search(sentence) is not None, _DEPTH.search(sentence) is not None
     if x == depth:
         return None
     return "x" if x else "depth"

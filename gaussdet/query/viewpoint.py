@@ -55,11 +55,10 @@ def transfer_votes(votes: np.ndarray, near: list[tuple[np.ndarray, np.ndarray]],
         from_left = rank <= len(order) - 1 - rank
         src, dst = (order, out_order) if from_left else (order[::-1], out_order[::-1])
         touched = np.union1d(cands, oc)
-        saved = votes[m, src[: min(len(src), len(dst))]].copy()
         new[m, touched, 0] = votes[m, touched].sum(1)  # background only, each its own mass
         new[m, touched, 1:] = 0.0
-        k = len(saved)
-        new[m, dst[:k]] = saved
+        k = min(len(src), len(dst))
+        new[m, dst[:k]] = votes[m, src[:k]]  # from the unchanged input
     return new
 
 
