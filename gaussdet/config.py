@@ -217,6 +217,8 @@ class RunConfig:
             if isinstance(grp, dict) and isinstance(grp.get("cluster"), dict):
                 # written before the masks chose between centres: keep what it ran (the nearest)
                 grp["cluster"] = {"vote_candidates": 1, **grp["cluster"]}
+            if isinstance(grp, dict):  # written before grouping rendered the views a budget left out
+                d["grouping"] = {"feature_views": "model", **grp}
             if isinstance(d.get("query"), dict):
                 # written before view-dependent votes were carried by rank: keep what it ran
                 d["query"] = {"view_transfer": False, **d["query"]}

@@ -436,19 +436,32 @@ class Pipeline:
             masks_key = fp.files(mdir / f"{cam.name}_s.npy" for cam in self.model_scene.cameras)
         base = {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"), "masks": masks_key}
         tag = g.file_tag
-        st = self.store.stage("grouping", self.store.groups_path(g.method, tag),
-                              {**base, "grouping": asdict(replace(g, given=None))})
+        extra = self._feature_cameras()
+        gkey = asdict(replace(g, given=None))
+        if extra:  # the cameras only the renderer reads; without a budget the option changes nothing
+            gkey["feature_cameras"] = self._key("all_cameras")
+        else:
+            gkey.pop("feature_views")
+        st = self.store.stage("grouping", self.store.groups_path(g.method, tag), {**base, "grouping": gkey})
         groups = self.store.load_groups(g.method, n, tag) if st.done() else None
         if groups is None:
             t = time.perf_counter()
             fkey = digest({**base, "features": asdict(g.features), "side": g.mask_side})
             groups, _ = build_groups(self.model_scene, mdir, g, (self.store.features_path, fkey),
-                                     progress=self.progress)
+                                     progress=self.progress, extra_cameras=extra)
             self.store.save_groups(g.method, groups, tag)
             self.store.finish(st)
             self._time("grouping", t)
         self._groups = groups
         return groups
+
+    def _feature_cameras(self) -> list:
+        """The cameras outside the model views that grouping renders (no model reads them):
+        all of them when ``grouping.feature_views`` is "all" and a budget left some out."""
+        if self.config.grouping.feature_views != "all" or self.config.grouping.method != "hdbscan":
+            return []
+        keep = {c.name for c in self.model_scene.cameras}
+        return [c for c in self.scene.cameras if c.name not in keep]
 
     def detector(self) -> Detector | None:
         """The run's detector, built once (None when the run uses detection files only)."""
@@ -551,7 +564,10 @@ class Pipeline:
         means = self.scene.gaussians.means
         out = {}
         for lv, vs in stats.items():
-            new = split_groups(vs.group_ids, gaussian_votes(vs, det), means, rc)
+            # the parts keep each view's valid Gaussians and significance, so these votes are
+            # the repaired stats' too: kept for the view transfer's category centres
+            self._label_votes[lv] = votes = gaussian_votes(vs, det)
+            new = split_groups(vs.group_ids, votes, means, rc)
             out[lv] = repaired_stats(vs, new)
             self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
         self._time("group_repair", t)

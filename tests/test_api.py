@@ -174,6 +174,20 @@ def test_a_run_json_from_before_the_view_transfer_keeps_what_it_ran(tmp_path):
     assert not c.query.view_transfer and c.query.view_neighbors == 12
 
 
+def test_a_run_json_from_before_the_left_out_views_fed_grouping_keeps_what_it_ran(tmp_path):
+    import json
+
+    from gaussdet.config import RunConfig
+
+    d = RunConfig(labels=("a",), model_views=4).to_dict()
+    assert d["grouping"]["feature_views"] == "all"
+    (tmp_path / "new.json").write_text(json.dumps(d))
+    assert RunConfig.load(tmp_path / "new.json").grouping.feature_views == "all"
+    del d["grouping"]["feature_views"]
+    (tmp_path / "run.json").write_text(json.dumps(d))
+    assert RunConfig.load(tmp_path / "run.json").grouping.feature_views == "model"
+
+
 def test_repair_coherence_flag_and_a_run_json_from_before_the_guard(tmp_path):
     """#26: the coherence guard is on by default, set or turned off with one flag, and a
     run.json written before it keeps the repair it ran (no guard)."""

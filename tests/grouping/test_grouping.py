@@ -281,3 +281,33 @@ def test_group_gaussians_one_candidate_is_the_nearest_centre(scene_masks):
     assert near.meta["vote_candidates"] == 1 and voted.meta["vote_candidates"] == 2
     with pytest.raises(Exception, match="vote_candidates"):
         ClusterConfig(vote_candidates=0)
+
+
+def test_views_without_masks_feed_the_rendered_assignment(scene_masks, tmp_path):
+    """A budget's left-out cameras (no masks there) still feed each Gaussian's rendered
+    feature: the features and the clustered masks are the model views' alone, and the groups
+    come closer to the objects."""
+    from dataclasses import replace
+
+    from gaussdet.eval.groups import group_quality
+
+    s = load_scene(scene_masks)
+    model, rest = s.cameras[::2], s.cameras[1::2]
+    masks = tmp_path / "m"
+    masks.mkdir()
+    for c in model:  # only the model views have mask files
+        (masks / f"{c.name}_s.npy").write_bytes((scene_masks / "masks" / f"{c.name}_s.npy").read_bytes())
+    sm = replace(s, cameras=model)
+    cfg = GroupingConfig(features=FeatureConfig(iterations=150))
+    alone, _ = build_groups(sm, masks, cfg, progress=False)
+    more, _ = build_groups(sm, masks, cfg, progress=False, extra_cameras=rest)
+    np.testing.assert_array_equal(more.features, alone.features)
+    for lv in ("s", "m", "l"):
+        np.testing.assert_array_equal(more.mask_to_cluster[lv], alone.mask_to_cluster[lv])
+    assert alone.meta["feature_views"] == len(model) and more.meta["feature_views"] == len(s.cameras)
+    gt = np.load(scene_masks / "gt" / "gaussians.npz")["instance_ids"]
+    q = {k: np.mean([group_quality(g.levels[lv], gt)["mean_object_best_match_iou"] for lv in ("s", "m", "l")])
+         for k, g in (("alone", alone), ("more", more))}
+    assert q["more"] > q["alone"]
+    with pytest.raises(Exception, match="feature_views"):
+        GroupingConfig(feature_views="some")
