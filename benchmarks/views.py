@@ -9,7 +9,9 @@ noise, default configuration) on every view and on 1/2, 1/4, 1/8 of them chosen 
 views stage; output masks are rendered at the scene's evaluation frames in every case
 (whether or not the models saw them). ``calls``: SAM images (one per model view) and
 Qwen2.5-VL calls (one per model view and prompt: labels and referring sentences). With
-``--keep`` finished (seed, budget) pairs are not redone.
+``--keep`` finished (seed, budget) pairs are not redone. ``--variants no-transfer,...``: the
+same runs answered again with those ablation variants (eval/ablations.py), reported beside the
+default under ``variants``; on a kept run only the answers are made.
 
     python benchmarks/views.py --part split --keep DIR [--fractions 4]
 
@@ -41,7 +43,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 
 
-def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None) -> dict:
+def _write(path: Path, row: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(row, indent=1))
+    tmp.replace(path)
+
+
+def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None, variants=()) -> dict:
     from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
     from gaussdet.eval.ablations import run_variants
     from gaussdet.synth.scene import make_scene
@@ -65,8 +73,22 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
             count = None if f == 1 else max(2, n_views // f)
             name = "all" if count is None else f"1/{f}"
             done = root / f"result_{f}.json"
+
+            def answered(pipe, names):  # the same run answered with other variants
+                tab = run_variants(pipe, gt["eval_frames"], root / f"eval_{f}", sd / "gt" / "lerf_ovs",
+                                   sd / "gt" / "ref_lerf", tuple(names))
+                return {v: {k: round(tab[v][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")} for v in names}
+
             if keep and done.is_file():
-                rows[name] = json.loads(done.read_text())
+                row = json.loads(done.read_text())
+                missing = [v for v in variants if v not in row.get("variants", {})]
+                if missing:  # every stage resumes from the kept run; only the answers are new
+                    pipe = Pipeline(scene, replace(base, model_views=count), root / f"run_{f}", progress=False,
+                                    log=lambda *a: None)
+                    pipe.run(write_outputs=False)
+                    row.setdefault("variants", {}).update(answered(pipe, missing))
+                    _write(done, row)
+                rows[name] = row
                 continue
             t = time.perf_counter()
             pipe = Pipeline(scene, replace(base, model_views=count), root / f"run_{f}", progress=False,
@@ -82,17 +104,20 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
                    "coverage": sel.coverage if sel is not None else None,
                    "seconds": round(time.perf_counter() - t, 1),
                    "timings": {k: round(v, 1) for k, v in pipe.timings.items()}}
+            if variants:
+                row["variants"] = answered(pipe, variants)
             rows[name] = row
             if keep:
-                tmp = done.with_suffix(".tmp")
-                tmp.write_text(json.dumps(row, indent=1))
-                tmp.replace(done)
+                _write(done, row)
         per_seed[seed] = {"views": n_views, "objects": len(gt["objects"]), "gaussians": len(scene.gaussians),
                           "budgets": rows}
     names = list(next(iter(per_seed.values()))["budgets"])
     mean = {n: {k: round(float(np.mean([per_seed[s]["budgets"][n][k] for s in seeds])), 4)
                 for k in ("lerf_ovs_miou", "ref_lerf_miou")} for n in names}
     for n in names:
+        for v in variants:
+            mean[n][v] = {k: round(float(np.mean([per_seed[s]["budgets"][n]["variants"][v][k] for s in seeds])), 4)
+                          for k in ("lerf_ovs_miou", "ref_lerf_miou")}
         if "all" in mean:
             mean[n]["delta_vs_all"] = {k: round(mean[n][k] - mean["all"][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
     return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
@@ -238,6 +263,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--fractions", default="1,2,4,8", help="1 = all views, k = 1/k of them")
     ap.add_argument("--keep", help="keep the runs here (and resume)")
+    ap.add_argument("--variants", default="", help="--part budget: ablation variants answered from the same runs "
+                    "(e.g. no-transfer), each reported beside the default")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     fr = [int(f) for f in a.fractions.split(",")]
@@ -253,7 +280,8 @@ def main() -> None:
         res = {"benchmark": "views", "part": "split", "machine": machine(),
                **split(a.keep, [f for f in fr if f > 1], a.preset, seeds)}
     else:
-        res = {"benchmark": "views", "part": a.part, "machine": machine(), **budget(a.preset, seeds, fr, a.keep)}
+        res = {"benchmark": "views", "part": a.part, "machine": machine(), **budget(a.preset, seeds, fr, a.keep,
+                                                                             [v for v in a.variants.split(",") if v])}
     emit(res)
 
 
