@@ -74,6 +74,10 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
             name = "all" if count is None else f"1/{f}"
             done = root / f"result_{f}.json"
 
+            def opened():  # the run of this budget (its finished stages are read back)
+                return Pipeline(scene, replace(base, model_views=count), root / f"run_{f}", progress=False,
+                                log=lambda *a: None)
+
             def answered(pipe, names):  # the same run answered with other variants
                 tab = run_variants(pipe, gt["eval_frames"], root / f"eval_{f}", sd / "gt" / "lerf_ovs",
                                    sd / "gt" / "ref_lerf", tuple(names))
@@ -83,16 +87,14 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
                 row = json.loads(done.read_text())
                 missing = [v for v in variants if v not in row.get("variants", {})]
                 if missing:  # every stage resumes from the kept run; only the answers are new
-                    pipe = Pipeline(scene, replace(base, model_views=count), root / f"run_{f}", progress=False,
-                                    log=lambda *a: None)
+                    pipe = opened()
                     pipe.run(write_outputs=False)
                     row.setdefault("variants", {}).update(answered(pipe, missing))
                     _write(done, row)
                 rows[name] = row
                 continue
             t = time.perf_counter()
-            pipe = Pipeline(scene, replace(base, model_views=count), root / f"run_{f}", progress=False,
-                            log=lambda *a: None)
+            pipe = opened()
             pipe.run(write_outputs=False)
             table = run_variants(pipe, gt["eval_frames"], root / f"eval_{f}", sd / "gt" / "lerf_ovs",
                                  sd / "gt" / "ref_lerf", ("gaussdet",))["gaussdet"]
