@@ -47,7 +47,8 @@ def quality(groups_levels, gt, seen) -> dict:
 
 def run(preset: str, iterations: int, noise_levels, seed: int = 0, reference: bool = False) -> dict:
     from gaussdet.grouping.cluster import ClusterConfig, group_gaussians
-    from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights
+    from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features
+    from gaussdet.grouping.weights import view_weights
     from gaussdet.io.scene import load_scene
     from gaussdet.masks import load_masks
     from gaussdet.render.view import scene_tensors

@@ -23,13 +23,13 @@ sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]
 from benchmarks._common import FIXTURES, emit, machine  # noqa: E402
 from gaussdet.io.gsplat_npz import load_gsplat_test_npz  # noqa: E402
 from gaussdet.render import isolated_group_weights, rasterize  # noqa: E402
-from gaussdet.render._project import project, sh_to_color  # noqa: E402
+from gaussdet.render._project import RasterSettings, View, project, sh_to_color  # noqa: E402
 from gaussdet.render.view import camera_tensors, scene_tensors  # noqa: E402
 
 
 def baseline_render(st, colors, vm, K, W, H, alpha_max=0.99, tile=16):
     """Plain tile-vectorised compositor: per-tile dense alpha, exclusive cumprod, T mask."""
-    p = project(st.means, st.quats, st.scales, st.opacities, vm, K, W, H)
+    p = project(View(st.means, st.quats, st.scales, st.opacities, vm, K, W, H, RasterSettings()))
     tw, th = (W + tile - 1) // tile, (H + tile - 1) // tile
     r = p.radii.float()
     x0 = torch.floor((p.means2d[:, 0] - r[:, 0]) / tile).clamp(0, tw).long()

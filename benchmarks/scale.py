@@ -38,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 from benchmarks.kernel import scene as kernel_scene  # noqa: E402
 from gaussdet.grouping.cluster import hdbscan_labels, level_views  # noqa: E402
-from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights  # noqa: E402
+from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features  # noqa: E402
+from gaussdet.grouping.weights import view_weights  # noqa: E402
 from gaussdet.io.cameras import Camera, intrinsics, look_at  # noqa: E402
 from gaussdet.io.detections import Detections, ImageDetections  # noqa: E402
 from gaussdet.masks.langsplat import MaskSet  # noqa: E402

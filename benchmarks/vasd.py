@@ -185,7 +185,7 @@ def bbox_evidence(keep: str) -> dict:
         sd = root / "scene"
         pipe, gt = _seed_pipeline(root, seed, record=False)
         groups = pipe.groups()
-        stats = pipe.view_stats(groups)
+        stats = pipe.view_stats()  # of those groups
         det = pipe.detections("labels", pipe.config.labels)
         inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
         cat = {o["instance"]: o["category"] for o in gt["objects"]}

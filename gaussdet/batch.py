@@ -32,6 +32,7 @@ from gaussdet.errors import GaussDetError
 from gaussdet.eval import evaluate_lerf_ovs, evaluate_ref_lerf, evaluate_scannet
 from gaussdet.io.scene import open_scene
 from gaussdet.pipeline import Pipeline
+from gaussdet.pipeline.checks import check_sources
 from gaussdet.store import digest
 from gaussdet.utils.atomic import save_npy, write_json, write_text
 from gaussdet.utils.log import Messages
@@ -123,6 +124,30 @@ def load_manifest(path: str | os.PathLike) -> list[BatchScene]:
 
 
 # -- one scene -------------------------------------------------------------------------------
+def load_jobs(manifest: str | os.PathLike, root: str | os.PathLike, parser, configure) -> list[BatchJob]:
+    """The jobs of a manifest: each scene's options parsed exactly as ``gaussdet run``'s.
+
+    ``parser``: an argparse parser of ``gaussdet run``'s options whose errors raise a
+    GaussDetError; ``configure(namespace)``: its RunConfig. An unknown key or a bad value
+    is one line naming the manifest and the scene, before any scene runs."""
+    known = {o[2:].replace("-", "_") for a in parser._actions for o in a.option_strings}
+    jobs = []
+    for s in load_manifest(manifest):
+        bad = sorted(set(s.options) - known - {"scene"})
+        if bad:
+            raise GaussDetError(f"scene '{s.name}': '{bad[0]}' is not an option of gaussdet run", manifest)
+        try:
+            ns = parser.parse_args(s.run_argv(Path(root) / s.name)[1:])
+            cfg = configure(ns)
+            check_sources(cfg)
+            if ns.threads is not None and ns.threads < 1:
+                raise GaussDetError(f"threads must be >= 1, got {ns.threads}")
+        except GaussDetError as e:
+            raise GaussDetError(f"scene '{s.name}': {e}", manifest) from None
+        jobs.append(BatchJob(s, cfg, ns.threads))
+    return jobs
+
+
 def run_scene(config: RunConfig, out: str | os.PathLike, truth: dict | None = None) -> dict:
     """Run one scene exactly as ``gaussdet run`` does and score it against ``truth``.
     Returns the summary row (status, seconds, selected Gaussians per query, metrics)

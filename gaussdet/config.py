@@ -38,6 +38,8 @@ from gaussdet.io.scene import SceneConfig
 from gaussdet.io.splats import WRITE_FORMATS
 from gaussdet.query.score import QueryConfig
 from gaussdet.utils.atomic import write_json
+from gaussdet.utils.params import Integer, Real, validate
+from gaussdet.vasd.repair import RepairConfig
 from gaussdet.vasd.stats import VASDConfig
 from gaussdet.views.generate import GenerateConfig
 
@@ -92,17 +94,15 @@ class DetectorConfig:
     detections: str | None = None
     referring_detections: str | None = None
 
+    _constraints = {"timeout": Real(0, closed="neither", unit="seconds"), "retries": Integer(0),
+                    "concurrency": Integer(1, none="None (the backend's)"),
+                    "batch_size": Integer(1, none="None (the backend's)"),
+                    "max_new_tokens": Integer(1, none="None (the backend's)")}
+
     def __post_init__(self):
         if self.name is not None:
             check_detector_name(self.name)
-        if not self.timeout > 0:
-            raise ConfigError(f"timeout must be > 0 seconds, got {self.timeout}")
-        if self.retries < 0:
-            raise ConfigError(f"retries must be >= 0, got {self.retries}")
-        for k in ("concurrency", "batch_size", "max_new_tokens"):
-            v = getattr(self, k)
-            if v is not None and v < 1:
-                raise ConfigError(f"{k} must be >= 1, got {v}")
+        validate(self, self._constraints)
 
     def options(self) -> dict:
         """Keyword options for ``make_detector`` (the backend's defaults where None)."""
@@ -163,9 +163,7 @@ class RunConfig:
                               f"use 'gaussdet query' for new prompts")
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be {' or '.join(PRESETS)}, got '{self.preset}'")
-        if self.model_views is not None and (isinstance(self.model_views, bool) or not isinstance(self.model_views, int)
-                                             or self.model_views < 1):
-            raise ConfigError(f"model_views must be an integer >= 1 or all, got {self.model_views!r}")
+        validate(self, {"model_views": Integer(1, none="all")})
         if self.segment_format not in WRITE_FORMATS:
             raise ConfigError(f"segment_format must be one of {', '.join(WRITE_FORMATS)}, got '{self.segment_format}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:
@@ -183,6 +181,32 @@ class RunConfig:
         (inputs, labels, detector) kept."""
         grouping = replace(self.grouping, cluster=self.grouping.cluster.paper())
         return replace(self, grouping=grouping, vasd=self.vasd.paper(), query=self.query.paper(), preset="paper")
+
+    def chosen(self, paper: bool = False, *, vote_candidates: int | None = None, occlusion_aware: bool | None = None,
+               repair: bool | None = None, repair_coherence: float | None = None, referring_prior: str | None = None,
+               view_neighbors: int | None = None, view_transfer: bool | None = None) -> "RunConfig":
+        """This config under the paper's preset when ``paper`` (:meth:`paper`), then each
+        explicit choice that is not None over it: an explicit choice beats the preset.
+        The bbox baseline assigns whole groups, so it never repairs them."""
+        cfg = self.paper() if paper else self
+        v, q, g = cfg.vasd, cfg.query, cfg.grouping
+        if vote_candidates is not None:
+            g = replace(g, cluster=replace(g.cluster, vote_candidates=vote_candidates))
+        if occlusion_aware is not None:
+            v = replace(v, occlusion_aware=occlusion_aware)
+        if repair is not None:
+            v = replace(v, repair=RepairConfig() if repair else None)
+        if repair_coherence is not None and v.repair is not None:
+            v = replace(v, repair=replace(v.repair, min_coherence=repair_coherence))
+        if cfg.label_assignment == "bbox":
+            v = replace(v, repair=None)
+        if referring_prior is not None:
+            q = replace(q, referring_prior=referring_prior)
+        if view_neighbors is not None:
+            q = replace(q, view_neighbors=view_neighbors)
+        if view_transfer is not None:
+            q = replace(q, view_transfer=view_transfer)
+        return replace(cfg, grouping=g, vasd=v, query=q)
 
     def with_scene(self, scene: SceneConfig | None) -> "RunConfig":
         return self if scene is None or scene == self.scene else replace(self, scene=scene)

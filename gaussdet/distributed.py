@@ -25,7 +25,7 @@ from gaussdet.io.scene import Scene, SceneConfig, open_scene
 from gaussdet.masks.classical import classical_masks
 from gaussdet.masks.langsplat import write_mask_files
 from gaussdet.masks.sam import sam_segmenter
-from gaussdet.pipeline import build_detector, check_mask_source
+from gaussdet.sources import build_detector, check_mask_source
 from gaussdet.utils.threads import set_threads
 
 
@@ -67,7 +67,7 @@ class MaskWorker:
         self.error = None
         try:
             self.scene = open_scene(scene)
-            check_mask_source(self.scene, masks)
+            check_mask_source(self.scene, masks, images=False)  # the driver checked the images; the weights load here
             if masks.source == "sam":
                 self.segment_image = sam_segmenter(masks.checkpoint, masks.model_type, masks.device)
             else:

@@ -40,7 +40,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +76,27 @@ def array_digest(*arrays: np.ndarray) -> str:
         h.update(f"{a.dtype.str}{a.shape}".encode())
         h.update(memoryview(a).cast("B"))
     return h.hexdigest()
+
+
+def gaussians_key(scene, fingerprints: "Fingerprints") -> str:
+    """The content key of a scene's Gaussians: its file's bytes (with the loader's option
+    that changes what is read), or the arrays of one built in memory."""
+    g = scene.gaussians
+    if scene.source is not None and scene.ply_path is not None:
+        return digest([fingerprints.file(scene.ply_path), scene.source.drop_invalid, len(g)])
+    return array_digest(g.means, g.log_scales, g.quats_raw, g.opacity_logits, g.sh)
+
+
+def cameras_key(cameras) -> str:
+    """The content key of cameras: names, sizes, poses and intrinsics."""
+    return digest([(c.name, c.width, c.height, array_digest(c.viewmat, c.K)) for c in cameras])
+
+
+def features_key(gaussians: str, cameras: str, masks: str, grouping) -> str:
+    """The key of the trained instance features (``grouping``: a GroupingConfig): what
+    ``gaussdet run`` and ``gaussdet group`` both keep in features.npz."""
+    return digest({"gaussians": gaussians, "cameras": cameras, "masks": masks,
+                   "features": asdict(grouping.features), "side": grouping.mask_side})
 
 
 class Fingerprints:
@@ -193,6 +214,26 @@ class RunStore:
         stage.mark()
         self.computed.append(stage.name)
         self.fingerprints.flush()
+
+    def reuse(self, stage: Stage, load):
+        """``load()``'s artifact while ``stage``'s key matches, else None (a damaged one
+        is reported by ``load`` and returns None, so it is made again)."""
+        return load() if stage.done() else None
+
+    def keep(self, stage: Stage, obj, save=None):
+        """Save a freshly made artifact (``save(obj)``; None when the maker wrote it) and
+        mark ``stage`` done; returns ``obj``."""
+        if save is not None:
+            save(obj)
+        self.finish(stage)
+        return obj
+
+    def cached(self, name: str, path: Path, inputs: dict, make, load, save=None):
+        """The one cached stage: the artifact at ``path`` made from ``inputs``, read back
+        by ``load()`` while its key matches, else ``make()``, saved by ``save`` and marked."""
+        st = self.stage(name, path, inputs)
+        obj = self.reuse(st, load)
+        return self.keep(st, make(), save) if obj is None else obj
 
     def _damaged(self, path: Path, err) -> None:
         self.msg.warning(f"{path}: damaged or foreign artifact ({err}); recomputing it")

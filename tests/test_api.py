@@ -106,7 +106,7 @@ def test_stage_configs_validate(build, msg):
 def test_device_auto_is_the_cpu_here_and_cpu_runs(scene_dir, tmp_path):
     import torch
 
-    from gaussdet.pipeline import resolve_device
+    from gaussdet.sources import resolve_device
 
     assert resolve_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
     assert resolve_device("cpu") == torch.device("cpu")

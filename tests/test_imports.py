@@ -7,13 +7,18 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "gaussdet"
 LOWER = ("io", "render", "views", "masks", "grouping", "detect", "vasd", "query")
-UPPER = ("gaussdet.pipeline", "gaussdet.eval", "gaussdet.cli", "gaussdet.store", "gaussdet.config", "gaussdet.demo",
+UPPER = ("gaussdet.pipeline", "gaussdet.sources", "gaussdet.eval", "gaussdet.cli", "gaussdet.store", "gaussdet.config", "gaussdet.demo",
          "gaussdet.viewer", "gaussdet.batch", "gaussdet.distributed")
 # Imported inside functions on purpose: optional extras (and viser behind `gaussdet view`).
 OPTIONAL = {"transformers", "ultralytics", "segment_anything", "gsplat", "viser", "gaussdet.viewer", "ray"}
-# The command layer and the package face import per command / on first use (#25: --help
-# must not load torch); every other module keeps its imports at the top.
+# The command layer (the gaussdet.cli package) and the package face import per command /
+# on first use (#25: --help must not load torch); every other module keeps its imports at
+# the top.
 LAZY = {"gaussdet.cli", "gaussdet"}
+
+
+def _lazy(mod: str) -> bool:
+    return mod in LAZY or mod.startswith("gaussdet.cli.")
 
 
 def _module(p: Path) -> str:
@@ -88,5 +93,5 @@ def test_no_import_cycles():
 
 def test_function_level_imports_are_optional_dependencies():
     bad = [(mod, m) for mod, (_, inner) in _imports().items() for m in inner
-           if m.split(".")[0] not in OPTIONAL and m not in OPTIONAL and mod not in LAZY]
+           if m.split(".")[0] not in OPTIONAL and m not in OPTIONAL and not _lazy(mod)]
     assert not bad, bad

@@ -23,16 +23,8 @@ class Owlv2Detector(Detector):
                  nms_iou: float = 0.3, device: str | None = None, model_obj=None, processor=None, **_):
         super().__init__("owlv2", {"model": str(model), "threshold": threshold, "nms_iou": nms_iou})
         self.threshold, self.nms_iou = float(threshold), float(nms_iou)
-        if model_obj is None:
-            def load():
-                from transformers import Owlv2ForObjectDetection, Owlv2Processor
-
-                return Owlv2ForObjectDetection.from_pretrained(model), Owlv2Processor.from_pretrained(model)
-
-            model_obj, processor = load_pretrained("OWLv2", model, load)
-        self.model, self.processor = model_obj.eval(), processor
-        if device:
-            self.model.to(device)
+        self.model, self.processor = _hf_model("OWLv2", model, "Owlv2ForObjectDetection", "Owlv2Processor",
+                                               model_obj, processor, device)
 
     def detect(self, image, prompts, image_name=""):
         h, w = image.shape[:2]
@@ -59,6 +51,25 @@ class Owlv2Detector(Detector):
         return Detected(d, dropped)
 
 
+def _hf_model(title: str, model: str, model_class: str, processor_class: str, model_obj=None, processor=None,
+              device: str | None = None):
+    """A transformers detector's (model, processor): given, or loaded from ``model`` (a
+    local path or a hub name) by the named transformers classes; in eval mode, on
+    ``device`` when given."""
+    if model_obj is None:
+        def load():
+            import transformers  # optional extra
+
+            return (getattr(transformers, model_class).from_pretrained(model),
+                    getattr(transformers, processor_class).from_pretrained(model))
+
+        model_obj, processor = load_pretrained(title, model, load)
+    model_obj = model_obj.eval()
+    if device:
+        model_obj.to(device)
+    return model_obj, processor
+
+
 def _norm(s: str) -> str:
     return " ".join(s.lower().replace(".", " ").split())
 
@@ -74,16 +85,8 @@ class GroundingDinoDetector(Detector):
         super().__init__("grounding-dino", {"model": str(model), "threshold": threshold,
                                             "text_threshold": text_threshold, "nms_iou": nms_iou})
         self.threshold, self.text_threshold, self.nms_iou = float(threshold), float(text_threshold), float(nms_iou)
-        if model_obj is None:
-            def load():
-                from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
-
-                return AutoModelForZeroShotObjectDetection.from_pretrained(model), AutoProcessor.from_pretrained(model)
-
-            model_obj, processor = load_pretrained("Grounding DINO", model, load)
-        self.model, self.processor = model_obj.eval(), processor
-        if device:
-            self.model.to(device)
+        self.model, self.processor = _hf_model("Grounding DINO", model, "AutoModelForZeroShotObjectDetection",
+                                               "AutoProcessor", model_obj, processor, device)
 
     def match(self, phrase: str, prompts: list[str]) -> int:
         p = _norm(phrase)

@@ -17,7 +17,8 @@ import torch
 
 from gaussdet.errors import READ_ERRORS, ConfigError, GaussDetError
 from gaussdet.grouping.cluster import ClusterConfig, group_gaussians, kmeans_groups
-from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features, view_weights
+from gaussdet.grouping.features import FeatureConfig, prepare_targets, train_instance_features
+from gaussdet.grouping.weights import view_weights
 from gaussdet.grouping.groups import Groups
 from gaussdet.io.gaussians import GaussianModel, rgb_to_sh, write_ply
 from gaussdet.masks import load_masks

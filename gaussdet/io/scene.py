@@ -27,6 +27,7 @@ from gaussdet.io import trainers
 from gaussdet.io.cameras import Camera, check_cameras, load_cameras
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.io.splats import detect_format, is_splat_path, read_gaussians
+from gaussdet.utils.params import Integer, validate
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".JPG", ".JPEG", ".PNG")
 PLY_NAMES = ("point_cloud.ply", "scene_point_cloud.ply", "point_cloud.compressed.ply", "point_cloud.spz",
@@ -59,10 +60,7 @@ class SceneConfig:
     cameras: str | None = None
 
     def __post_init__(self):
-        if not isinstance(self.downscale, int) or self.downscale < 1:
-            raise ConfigError(f"downscale must be an integer >= 1, got {self.downscale}")
-        if self.iteration is not None and self.iteration < 0:
-            raise ConfigError(f"iteration must be >= 0, got {self.iteration}")
+        validate(self, {"downscale": Integer(1), "iteration": Integer(0, none="None (the highest)")})
 
 
 @dataclass

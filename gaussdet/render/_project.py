@@ -18,6 +18,46 @@ SH_C3 = (
 )
 
 
+@dataclass(frozen=True)
+class RasterSettings:
+    """How every entry point rasterizes (their keyword options ``**settings``).
+
+    near_plane, far_plane: the camera-z range kept. eps2d: the 2D dilation added to each
+    projected covariance (pixels squared). alpha_max: alpha clamp (0.99 as INRIA and
+    gsplat >= 1.6; 0.999 for gsplat <= 1.5.3). tile_size: screen tile side (default 16
+    for numba, 8 for torch); it changes speed only, never a pixel. backend: "numba"
+    (CPU), "torch", "gsplat" (CUDA tensors, plain renders only; gsplat 1.5.3: alpha clamp
+    0.999) or "auto" (see the module docstring).
+    """
+
+    near_plane: float = 0.01
+    far_plane: float = 1e10
+    eps2d: float = 0.3
+    alpha_max: float = 0.99
+    tile_size: int | None = None
+    backend: str = "auto"
+
+
+@dataclass(frozen=True)
+class View:
+    """One render's inputs: the Gaussians (means [N, 3], quats [N, 4] wxyz, scales [N, 3]
+    linear, opacities [N] in [0, 1]), the camera (viewmat [4, 4] world-to-camera, K [3, 3],
+    width, height) and the :class:`RasterSettings`."""
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    viewmat: Tensor
+    K: Tensor
+    width: int
+    height: int
+    s: RasterSettings
+
+    def tiles(self, numba_backend: bool) -> int:
+        return self.s.tile_size or (16 if numba_backend else 8)
+
+
 @dataclass
 class Projection:
     """Per-Gaussian screen-space quantities for one view (N Gaussians).
@@ -51,19 +91,12 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     ).reshape(quats.shape[:-1] + (3, 3))
 
 
-def project(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    viewmat: Tensor,
-    K: Tensor,
-    width: int,
-    height: int,
-    eps2d: float = 0.3,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-) -> Projection:
+def project(v: View) -> Projection:
+    """EWA projection of ``v``'s Gaussians into its camera (in the means' dtype)."""
+    dt = v.means.dtype
+    means, quats, scales, opacities = v.means, v.quats.to(dt), v.scales.to(dt), v.opacities.to(dt)
+    viewmat, K, width, height = v.viewmat.to(dt), v.K.to(dt), int(v.width), int(v.height)
+    eps2d, near_plane, far_plane = v.s.eps2d, v.s.near_plane, v.s.far_plane
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     mc = means @ R.T + t
     Rq = quat_to_rotmat(quats)

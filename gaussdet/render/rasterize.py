@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from gaussdet.render import _numba, gsplat_backend
-from gaussdet.render._project import Projection, project
+from gaussdet.render._project import RasterSettings, View, project
 from gaussdet.render._raster import build_rows, composite, tiles_to_image
 from gaussdet.utils.log import logger
 
@@ -63,6 +63,15 @@ class GroupWeights:
     gaussian_depths: Tensor
 
 
+def _view(means, quats, scales, opacities, colors, viewmat, K, width, height, settings: dict,
+          allow_gsplat: bool = False) -> View:
+    """The shared preamble: shapes and backend checked, the settings read."""
+    s = RasterSettings(**settings)
+    _check(means, quats, scales, opacities, colors)
+    _check_backend(s.backend, means, allow_gsplat)
+    return View(means, quats, scales, opacities, viewmat, K, width, height, s)
+
+
 def rasterize(
     means: Tensor,
     quats: Tensor,
@@ -76,12 +85,7 @@ def rasterize(
     *,
     background: Tensor | None = None,
     render_depth: bool = False,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
-    alpha_max: float = 0.99,
-    tile_size: int | None = None,
-    backend: str = "auto",
+    **settings,
 ) -> RenderOutput:
     """Render one view with gsplat's classic compositing.
 
@@ -96,35 +100,32 @@ def rasterize(
         K: [3, 3] intrinsics.
         width, height: image size.
         background: [D] added as T_final * background.
-        alpha_max: alpha clamp (0.99 as INRIA and gsplat >= 1.6; 0.999 for gsplat <= 1.5.3).
-        tile_size: screen tile side (default 16 for numba, 8 for torch); it changes
-            speed only, never a pixel.
-        backend: "numba" (CPU), "torch", "gsplat" (CUDA tensors, gsplat 1.5.3: alpha
-            clamp 0.999) or "auto" (see the module docstring).
+        render_depth: also composite camera depth (torch and numba backends).
+        settings: :class:`RasterSettings` (near_plane, far_plane, eps2d, alpha_max,
+            tile_size, backend).
     """
-    _check(means, quats, scales, opacities, colors)
-    _check_backend(backend, means)
-    if backend == "gsplat" or (backend == "auto" and means.is_cuda):
-        if backend == "gsplat" or gsplat_backend.available():
+    v = _view(means, quats, scales, opacities, colors, viewmat, K, width, height, settings, allow_gsplat=True)
+    s = v.s
+    if s.backend == "gsplat" or (s.backend == "auto" and means.is_cuda):
+        if s.backend == "gsplat" or gsplat_backend.available():
             if render_depth:
                 raise ValueError("render_depth is implemented by the torch backend only (backend='torch')")
             c, a, m2, r, d, wmax, wsum = gsplat_backend.rasterize_gsplat(
-                means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane,
-                far_plane, eps2d)
+                means, quats, scales, opacities, colors, viewmat, K, width, height, background, s.near_plane,
+                s.far_plane, s.eps2d)
             return RenderOutput(c, a, None, m2, r, d, wmax, wsum)
     with torch.no_grad():
-        if _use_numba(backend, means):
+        if _use_numba(s.backend, means):
             _announce_compile("render")
-            return _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width, height, eps2d,
-                                    near_plane, far_plane, tile_size or 16, alpha_max, background, render_depth)
-        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
-        tile_size = tile_size or 8
+            return _rasterize_numba(v, colors, background, render_depth)
+        proj = project(v)
+        tile_size = v.tiles(False)
         rows = build_rows(proj, width, height, tile_size)
         feats = colors
         if render_depth:
             dcol = proj.depths[:, None]
             feats = dcol if feats is None else torch.cat([feats.to(means.dtype), dcol], dim=1)
-        comp = composite(rows, proj, width, height, tile_size, feats, alpha_max, per_pixel=True)
+        comp = composite(rows, proj, width, height, tile_size, feats, s.alpha_max, per_pixel=True)
         T = tiles_to_image(comp.T, width, height, tile_size)
         out_c = out_d = None
         if comp.colors is not None:
@@ -150,13 +151,8 @@ def isolated_group_weights(
     width: int,
     height: int,
     *,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
-    alpha_max: float = 0.99,
-    tile_size: int | None = None,
     min_weight: float = 0.0,
-    backend: str = "auto",
+    **settings,
 ) -> GroupWeights:
     """Per-Gaussian weights as if every instance group were rendered alone, in one pass.
 
@@ -171,27 +167,27 @@ def isolated_group_weights(
             a pixel stops once its transmittance falls to it, which ends deep rows early.
             ``max_weight`` is exact wherever it exceeds ``min_weight`` and at most
             ``min_weight`` elsewhere; ``sum_weight`` is then a lower bound. 0 = exact.
-        backend: "numba" (CPU), "torch" (CPU or CUDA) or "auto" (numba for CPU tensors,
-            torch for CUDA tensors: one pass with rows = (tile, group), never a per-group loop).
+        settings: :class:`RasterSettings`; its backend "numba" (CPU), "torch" (CPU or
+            CUDA) or "auto" (numba for CPU tensors, torch for CUDA tensors: one pass with
+            rows = (tile, group), never a per-group loop).
         (others as :func:`rasterize`)
     Returns:
         :class:`GroupWeights` with max_weight [N], sum_weight [N].
     """
-    _check(means, quats, scales, opacities, None)
-    _check_backend(backend, means, allow_gsplat=False)
+    v = _view(means, quats, scales, opacities, None, viewmat, K, width, height, settings)
     if group_ids.shape != opacities.shape:
         raise ValueError(f"group_ids has shape {tuple(group_ids.shape)}, expected {tuple(opacities.shape)}")
     with torch.no_grad():
         g = group_ids.long()
         g = torch.where(g < 0, g.max().clamp_min(0) + 1, g) if len(g) else g
-        if _use_numba(backend, means):
+        if _use_numba(v.s.backend, means):
             _announce_compile("isolated")
-            return _isolated_numba(means, quats, scales, opacities, g, viewmat, K, width, height, eps2d, near_plane,
-                                   far_plane, tile_size or 16, alpha_max, min_weight)
-        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
-        tile_size = tile_size or 8
+            return _isolated_numba(v, g, min_weight)
+        proj = project(v)
+        tile_size = v.tiles(False)
         rows = build_rows(proj, width, height, tile_size, group_ids=g)
-        comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=False, t_stop=min_weight)
+        comp = composite(rows, proj, width, height, tile_size, None, v.s.alpha_max, per_pixel=False,
+                         t_stop=min_weight)
         return GroupWeights(comp.max_weight, comp.sum_weight, proj.means2d, proj.radii, proj.depths)
 
 
@@ -205,13 +201,8 @@ def pixel_weights(
     width: int,
     height: int,
     *,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
-    eps2d: float = 0.3,
-    alpha_max: float = 0.99,
-    tile_size: int | None = None,
     min_weight: float = 0.0,
-    backend: str = "auto",
+    **settings,
 ) -> Tensor:
     """The blending weights of one view as a sparse matrix.
 
@@ -222,23 +213,23 @@ def pixel_weights(
 
     Args:
         min_weight: keep only the weights >= it (0 keeps every nonzero weight).
-        backend: "numba" (CPU), "torch" (CPU or CUDA) or "auto".
+        settings: :class:`RasterSettings`; its backend "numba" (CPU), "torch" (CPU or
+            CUDA) or "auto".
         (others as :func:`rasterize`)
     Returns:
         Coalesced sparse COO tensor [H * W, N] (row-major pixel index ``y * W + x``).
     """
-    _check(means, quats, scales, opacities, None)
-    _check_backend(backend, means, allow_gsplat=False)
+    v = _view(means, quats, scales, opacities, None, viewmat, K, width, height, settings)
     n = means.shape[0]
     with torch.no_grad():
-        if _use_numba(backend, means):
+        if _use_numba(v.s.backend, means):
             _announce_compile("pixel_weights")
-            return _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, height, eps2d,
-                                        near_plane, far_plane, tile_size or 16, alpha_max, min_weight)
-        proj = _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near_plane, far_plane)
-        tile_size = tile_size or 8
+            return _pixel_weights_numba(v, min_weight)
+        proj = project(v)
+        tile_size = v.tiles(False)
         rows = build_rows(proj, width, height, tile_size)
-        comp = composite(rows, proj, width, height, tile_size, None, alpha_max, per_pixel=True, collect_pixels=True)
+        comp = composite(rows, proj, width, height, tile_size, None, v.s.alpha_max, per_pixel=True,
+                         collect_pixels=True)
         if comp.pix_index:
             idx = torch.stack([torch.cat(comp.pix_index), torch.cat(comp.pix_gid)])
             val = torch.cat(comp.pix_w)
@@ -249,14 +240,6 @@ def pixel_weights(
             keep = val >= min_weight
             idx, val = idx[:, keep], val[keep]
         return torch.sparse_coo_tensor(idx, val, (width * height, n), check_invariants=False).coalesce()
-
-
-def _project(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far) -> Projection:
-    dt = means.dtype
-    return project(
-        means, quats.to(dt), scales.to(dt), opacities.to(dt), viewmat.to(dt), K.to(dt),
-        int(width), int(height), eps2d, near, far,
-    )
 
 
 def _check(means, quats, scales, opacities, colors) -> None:
@@ -356,11 +339,11 @@ def release_scratch() -> None:
     _SCRATCH.__dict__.pop("bufs", None)
 
 
-def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, K, width, height, eps2d, near, far,
-                   ts, want_proj=True):
+def _numba_prepare(v: View, feats, with_depth, want_proj=True):
     """Project with the compiled kernel, order the visible Gaussians by depth, build their
     records and bin them into ts-pixel tiles (and, with ``want_proj``, the projected means,
     radii and depths as tensors: [N]-size copies the pixel weights do not use)."""
+    means, width, height, ts = v.means, v.width, v.height, v.tiles(True)
     if not 1 <= ts <= _numba.MAX_TILE:
         raise ValueError(f"the numba backend's tiles are 1 to {_numba.MAX_TILE} pixels wide, got tile_size={ts}")
     dt = means.dtype
@@ -368,8 +351,8 @@ def _numba_prepare(means, quats, scales, opacities, feats, with_depth, viewmat, 
     f64 = lambda t: np.ascontiguousarray(t.detach().to(torch.float64).numpy())  # noqa: E731
     n = means.shape[0]
     prj, depths, radii, tiles, ok = _numba.project(
-        arr(means), arr(quats), arr(scales), arr(opacities), f64(viewmat), f64(K), int(width), int(height),
-        float(eps2d), float(near), float(far), ts, _scratch("prj", (n, _numba.REC), np.float64),
+        arr(means), arr(v.quats), arr(v.scales), arr(v.opacities), f64(v.viewmat), f64(v.K), int(width), int(height),
+        float(v.s.eps2d), float(v.s.near_plane), float(v.s.far_plane), ts, _scratch("prj", (n, _numba.REC), np.float64),
         _scratch("tiles", (n, 4), np.int32))
     tw, th = (width + ts - 1) // ts, (height + ts - 1) // ts
     order = _numba.depth_order(depths, ok)
@@ -399,15 +382,14 @@ def _per_gaussian(order, wmax, ids, pairs, n, dt):
     return torch.from_numpy(out_max), torch.from_numpy(out_sum)
 
 
-def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width, height, eps2d, near, far, ts,
-                     alpha_max, background, render_depth) -> RenderOutput:
+def _rasterize_numba(v: View, colors, background, render_depth) -> RenderOutput:
+    means, width, height, ts = v.means, v.width, v.height, v.tiles(True)
     dt = means.dtype
     npdt = torch.empty(0, dtype=dt).numpy().dtype
     n = means.shape[0]
     # float64 features whatever the colours' dtype: one compiled signature of records()
     feats = np.zeros((n, 0)) if colors is None else np.ascontiguousarray(colors.detach().numpy(), dtype=np.float64)
-    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(
-        means, quats, scales, opacities, feats, render_depth, viewmat, K, width, height, eps2d, near, far, ts)
+    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(v, feats, render_depth)
     D = rec.shape[1] - _numba.REC
     bg = np.zeros(D)
     if colors is not None and background is not None:
@@ -416,7 +398,7 @@ def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width,
     img[...] = bg.astype(npdt)
     alphas = np.zeros((height, width), npdt)
     wmax, pairs = _work_buffers(len(order), len(ids))
-    _numba.composite(start, ids, _numba.tile_order(tw * th), rec, D, width, height, tw, ts, float(alpha_max),
+    _numba.composite(start, ids, _numba.tile_order(tw * th), rec, D, width, height, tw, ts, float(v.s.alpha_max),
                      numba.get_num_threads(), bg, img, alphas, wmax, pairs)
     img_t = torch.from_numpy(img)
     out_c = out_d = None
@@ -429,29 +411,26 @@ def _rasterize_numba(means, quats, scales, opacities, colors, viewmat, K, width,
     return RenderOutput(out_c, torch.from_numpy(alphas), out_d, m2, radii, depths, wmax_t, wsum_t)
 
 
-def _isolated_numba(means, quats, scales, opacities, g: Tensor, viewmat, K, width, height, eps2d, near, far, ts,
-                    alpha_max, t_stop) -> GroupWeights:
+def _isolated_numba(v: View, g: Tensor, t_stop) -> GroupWeights:
+    means, width, height, ts = v.means, v.width, v.height, v.tiles(True)
     dt = means.dtype
     n = means.shape[0]
-    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(
-        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts)
+    rec, order, start, ids, tw, th, (m2, radii, depths) = _numba_prepare(v, np.zeros((n, 0)), False)
     ng = int(g.max()) + 1 if len(g) else 1
     groups = np.ascontiguousarray(g.numpy()[order], dtype=np.int32)  # by record
     wmax, pairs = _work_buffers(len(order), len(ids))
-    _numba.isolated(start, ids, _numba.tile_order(tw * th), rec, groups, ng, width, height, tw, ts, float(alpha_max),
+    _numba.isolated(start, ids, _numba.tile_order(tw * th), rec, groups, ng, width, height, tw, ts, float(v.s.alpha_max),
                     float(t_stop), numba.get_num_threads(), wmax, pairs)
     wmax_t, wsum_t = _per_gaussian(order, wmax, ids, pairs, n, dt)
     return GroupWeights(wmax_t, wsum_t, m2, radii, depths)
 
 
-def _pixel_weights_numba(means, quats, scales, opacities, viewmat, K, width, height, eps2d, near, far, ts, alpha_max,
-                         min_weight) -> Tensor:
+def _pixel_weights_numba(v: View, min_weight) -> Tensor:
+    means, width, height, ts = v.means, v.width, v.height, v.tiles(True)
     n = means.shape[0]
-    rec, order, start, ids, tw, th, _ = _numba_prepare(
-        means, quats, scales, opacities, np.zeros((n, 0)), False, viewmat, K, width, height, eps2d, near, far, ts,
-        want_proj=False)
+    rec, order, start, ids, tw, th, _ = _numba_prepare(v, np.zeros((n, 0)), False, want_proj=False)
     perm = _numba.tile_order(tw * th)
-    args = (start, ids, perm, rec, width, height, tw, ts, float(alpha_max), float(min_weight))
+    args = (start, ids, perm, rec, width, height, tw, ts, float(v.s.alpha_max), float(min_weight))
     threads = numba.get_num_threads()
     # One pass into per-thread buffers sized from the last view's triplets a pixel (a
     # second pass only when a thread's share outgrows them: the first counted it exactly)

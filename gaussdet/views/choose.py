@@ -29,10 +29,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.errors import GaussDetError
 from gaussdet.io.cameras import Camera
 from gaussdet.render.view import SceneTensors, render_view
 from gaussdet.utils.atomic import write_json
+from gaussdet.utils.params import Integer, Real, validate
 
 
 @dataclass(frozen=True)
@@ -53,16 +54,12 @@ class ViewsConfig:
     min_angle: float = 15.0
     max_side: int = 256
 
+    _constraints = {"count": Integer(1, none="all"), "min_views": Integer(1),
+                    "weight_threshold": Real(0, 1, "neither"), "opacity_threshold": Real(0, 1, "left"),
+                    "min_angle": Real(0, 180, "left", unit="degrees"), "max_side": Integer(16)}
+
     def __post_init__(self):
-        if self.count is not None and (not isinstance(self.count, int) or isinstance(self.count, bool)
-                                       or self.count < 1):
-            raise ConfigError(f"the number of model views must be an integer >= 1 or all, got {self.count!r}")
-        if not (isinstance(self.min_views, int) and self.min_views >= 1):
-            raise ConfigError(f"min_views must be an integer >= 1, got {self.min_views!r}")
-        if not (0 < self.weight_threshold < 1 and 0 <= self.opacity_threshold < 1):
-            raise ConfigError("weight_threshold must be in (0, 1) and opacity_threshold in [0, 1)")
-        if not (0 <= self.min_angle < 180 and self.max_side >= 16):
-            raise ConfigError("min_angle must be in [0, 180) degrees and max_side >= 16")
+        validate(self, self._constraints, {"count": "the number of model views"})
 
 
 @dataclass

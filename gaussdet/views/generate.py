@@ -45,11 +45,12 @@ from scipy.spatial import cKDTree
 from scipy.stats import skew
 from tqdm import tqdm
 
-from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.errors import GaussDetError
 from gaussdet.io.cameras import Camera, intrinsics, look_at, write_inria_cameras
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors, to_uint8
 from gaussdet.utils.atomic import save_png, write_json, write_text
+from gaussdet.utils.params import Integer, OneOf, Pair, Real, validate
 from gaussdet.views.choose import ViewSelection, ViewsConfig, choose_views
 
 UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")
@@ -94,19 +95,16 @@ class GenerateConfig:
     core_density: float = 0.25
     margin: float = 0.03
 
+    _constraints = {"count": Integer(1), "size": Pair(Integer(16, 8192), "(width height)"),
+                    "fov": Real(10, 150, unit="degrees"), "up": OneOf(UP_CHOICES),
+                    "opacity_threshold": Real(0, 1, "left"), "core_density": Real(0, 1, "right"),
+                    "margin": Real(0, 0.5, "left")}
+    _names = {"count": "the number of views", "size": "the image size", "fov": "the field of view"}
+
     def __post_init__(self):
-        if isinstance(self.count, bool) or not isinstance(self.count, int) or self.count < 1:
-            raise ConfigError(f"the number of views must be an integer >= 1, got {self.count!r}")
-        size = tuple(self.size)
-        if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and 16 <= s <= 8192 for s in size):
-            raise ConfigError(f"the image size must be two integers (width height) in 16..8192, got {self.size!r}")
-        object.__setattr__(self, "size", size)
-        if not (isinstance(self.fov, (int, float)) and 10.0 <= self.fov <= 150.0):
-            raise ConfigError(f"the field of view must be in 10..150 degrees, got {self.fov!r}")
-        if self.up not in UP_CHOICES:
-            raise ConfigError(f"up must be one of {', '.join(UP_CHOICES)}, got {self.up!r}")
-        if not (0 <= self.opacity_threshold < 1 and 0 < self.core_density <= 1 and 0 <= self.margin < 0.5):
-            raise ConfigError("opacity_threshold must be in [0, 1), core_density in (0, 1] and margin in [0, 0.5)")
+        if isinstance(self.size, list):  # from JSON
+            object.__setattr__(self, "size", tuple(self.size))
+        validate(self, self._constraints, self._names)
 
 
 @dataclass

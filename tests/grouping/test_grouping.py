@@ -146,7 +146,7 @@ def test_one_render_a_view_serves_every_level():
 
 
 def _random_views(n=400, seed=0):
-    from gaussdet.grouping.features import view_weights
+    from gaussdet.grouping.weights import view_weights
     from gaussdet.io.cameras import Camera, intrinsics, look_at
     from gaussdet.io.gaussians import GaussianModel
     from gaussdet.render import scene_tensors
@@ -177,14 +177,14 @@ def test_view_weights_vote_reads_the_label_under_each_centre():
         got = w.vote(labels, cand, np.zeros((n, 2)))
         np.testing.assert_allclose(got, expect, rtol=1e-5, atol=1e-6)
         assert got[np.setdiff1d(np.arange(n), w.cols.numpy())].sum() == 0  # unseen Gaussians get nothing
-    from gaussdet.grouping.features import ViewWeights
+    from gaussdet.grouping.weights import ViewWeights
 
     with pytest.raises(ValueError, match="centres"):
         ViewWeights(W[0].W.to_sparse_coo().coalesce()).vote(labels, cand, np.zeros((n, 2)))
 
 
 def test_centre_pixels_are_the_renderers_floored_centres():
-    from gaussdet.grouping.features import centre_pixels
+    from gaussdet.grouping.weights import centre_pixels
     from gaussdet.io.cameras import Camera, intrinsics, look_at
     from gaussdet.io.gaussians import GaussianModel
     from gaussdet.render import render_view, scene_tensors
@@ -250,7 +250,7 @@ def test_masks_choose_between_the_two_nearest_centres():
 def test_group_gaussians_one_candidate_is_the_nearest_centre(scene_masks):
     from gaussdet.grouping.build import prepare_targets
     from gaussdet.grouping.cluster import group_gaussians, level_views
-    from gaussdet.grouping.features import view_weights
+    from gaussdet.grouping.weights import view_weights
     from gaussdet.render import scene_tensors
 
     s = load_scene(scene_masks)

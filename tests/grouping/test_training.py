@@ -98,7 +98,8 @@ def test_compiled_segment_normalize_matches_torch():
 def test_training_gives_the_same_bits_twice():
     """Same inputs and seed, same features: no step may depend on thread timing (the
     backward of x[idx] with repeated indices did, on the CPU)."""
-    from gaussdet.grouping.features import FeatureConfig, ViewWeights, train_instance_features
+    from gaussdet.grouping.features import FeatureConfig, train_instance_features
+    from gaussdet.grouping.weights import ViewWeights
 
     rng = np.random.default_rng(3)
     n, hw, nnz = 2000, 12000, 60000  # above torch's parallel grain: a thread-dependent sum would show
@@ -119,7 +120,8 @@ def test_row_kernels_on_threads_give_the_bits_of_one_block(monkeypatch):
     """Adam's rows and the segment normalisation run on blocks of rows from several
     threads at LeRF scale; a row's bits must not depend on the blocks or the threads."""
     from gaussdet.grouping import features
-    from gaussdet.grouping.features import FeatureConfig, ViewWeights, train_instance_features
+    from gaussdet.grouping.features import FeatureConfig, train_instance_features
+    from gaussdet.grouping.weights import ViewWeights
     from gaussdet.utils.jit import row_blocks
 
     assert row_blocks(10, 4) == [(0, 10)]  # small: one block
@@ -149,7 +151,7 @@ def test_row_kernels_on_threads_give_the_bits_of_one_block(monkeypatch):
 def test_view_weights_compaction_is_torch_s_entry_for_entry():
     """ViewWeights builds its compacted CSR and transpose with counting sorts: the same
     crow / col / values as torch's unique + coalesce route, on random and edge patterns."""
-    from gaussdet.grouping.features import ViewWeights
+    from gaussdet.grouping.weights import ViewWeights
 
     rng = np.random.default_rng(3)
 

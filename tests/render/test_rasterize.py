@@ -4,7 +4,7 @@ import torch
 
 from gaussdet.render import isolated_group_weights, pixel_weights, rasterize
 from gaussdet.render._raster import build_rows, composite
-from gaussdet.render.rasterize import _project
+from gaussdet.render._project import RasterSettings, View, project
 from tests.render import oracle
 
 
@@ -89,7 +89,7 @@ def test_isolated_groups_min_weight_keeps_weights_above_it_exact(min_weight):
     gw = isolated_group_weights(t[0], t[1], t[2], t[3], torch.as_tensor(groups), t[5], t[6], W, H,
                                 min_weight=min_weight, tile_size=8)
     # Small chunks (as in big scenes) so that stopped pixels really skip later Gaussians.
-    proj = _project(t[0], t[1], t[2], t[3], t[5], t[6], W, H, 0.3, 0.01, 1e10)
+    proj = project(View(t[0], t[1], t[2], t[3], t[5], t[6], W, H, RasterSettings()))
     rows = build_rows(proj, W, H, 8, group_ids=torch.as_tensor(groups))
     small = composite(rows, proj, W, H, 8, None, 0.99, per_pixel=False, budget=64 * 2, t_stop=min_weight)
     for mw, sw in ((gw.max_weight.numpy(), gw.sum_weight.numpy()), (small.max_weight.numpy(), small.sum_weight.numpy())):

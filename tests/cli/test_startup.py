@@ -50,6 +50,8 @@ def test_unknown_public_name_is_an_attribute_error():
 
 def test_choice_lists_match_the_registry_and_presets():
     from gaussdet.cli import DETECTOR_NAMES, SYNTH_PRESETS, UP_CHOICES
+    from gaussdet.cli.options import MASK_SOURCES
+    from gaussdet.config import MASK_SOURCES as CONFIG_MASK_SOURCES
     from gaussdet.detect import available_detectors
     from gaussdet.synth.scene import PRESETS
     from gaussdet.views import UP_CHOICES as VIEWS_UP
@@ -57,3 +59,4 @@ def test_choice_lists_match_the_registry_and_presets():
     assert list(DETECTOR_NAMES) == available_detectors()
     assert list(SYNTH_PRESETS) == list(PRESETS)
     assert UP_CHOICES == VIEWS_UP
+    assert MASK_SOURCES == CONFIG_MASK_SOURCES

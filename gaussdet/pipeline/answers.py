@@ -1,0 +1,181 @@
+"""The answers of a run: a text's per-Gaussian scores from its VASD (supplementary B),
+and the extensions beyond the paper that read more than one VASD column: the referring
+prior (a sentence's groups must score for its head category) and view-dependent
+sentences ("the leftmost mug") answered per output view from the nearest model views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+
+import numpy as np
+
+from gaussdet.errors import GaussDetError
+from gaussdet.io.cameras import Camera
+from gaussdet.io.detections import Detections
+from gaussdet.query.referring import head_category, view_dependent, viewer_axis
+from gaussdet.query.score import QueryResult, category_prior, score_query
+from gaussdet.query.viewpoint import group_centres, transfer_votes, view_order
+from gaussdet.store import digest
+from gaussdet.vasd.repair import gaussian_votes
+from gaussdet.vasd.stats import compute_levels_view_stats
+from gaussdet.vasd.vasd import VASD, aggregate
+
+# A group counts among a view's candidates for a view-dependent sentence when this share of
+# its Gaussians is valid there (the view statistics' filters).
+VISIBLE_SHARE = 0.1
+
+
+def nearest_views(cameras, cam, m: int) -> np.ndarray:
+    """Indices of the ``m`` cameras nearest ``cam``: distance between centres (in units of
+    the cameras' median distance to their centroid) plus 1 - cos of the angle between the
+    viewing directions."""
+    c = np.stack([x.center for x in cameras])
+    d = np.stack([np.linalg.inv(x.viewmat)[:3, 2] for x in cameras])
+    c0, d0 = cam.center, np.linalg.inv(cam.viewmat)[:3, 2]
+    scale = float(np.median(np.linalg.norm(c - c.mean(0), axis=1))) or 1.0
+    score = np.linalg.norm(c - c0, axis=1) / scale + (1.0 - d @ d0)
+    return np.argsort(score, kind="stable")[:m]
+
+
+class Answers:
+    """The pipeline's answers (a part of :class:`~gaussdet.pipeline.Pipeline`)."""
+
+    def score(self, text: str, vasds: dict[str, VASD], col: int, allow_empty: bool = False,
+              prior: dict[str, np.ndarray] | None = None) -> QueryResult:
+        """Per-Gaussian scores of column ``col`` of ``vasds`` (supplementary B).
+        ``allow_empty``: no supporting group gives an empty answer with a warning;
+        ``prior``: level -> [G] weights of the groups (the referring prior)."""
+        qcfg = self.config.query
+        dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
+        index = self.neighbor_index() if qcfg.bilateral else None
+        levels = {lv: s.group_ids for lv, s in self.vasd_stats().items()}
+        try:
+            return score_query(text, levels, dists, col, index, qcfg, prior)
+        except GaussDetError:
+            if not allow_empty:
+                raise
+            self.msg.warning(f"no instance group supports '{text}'; its masks are empty")
+            n = len(self.scene.gaussians)
+            return QueryResult(text, np.zeros(n, np.float32), np.zeros(n, bool), {})
+
+    def answer(self, text: str) -> QueryResult:
+        """Any text: a label from the label space, a sentence the run detected, or a new
+        prompt (detected on demand with the run's detector, cached in OUT)."""
+        text = text.strip()
+        if not text:
+            raise GaussDetError("empty query")
+        labels = list(self.config.labels)
+        if text in labels:
+            return self.score(text, self.label_vasd(), 1 + labels.index(text))
+        det = self.prompt_detections(text)
+        return self.score(text, self.vasd(self.vasd_stats(), det), 1, prior=self.referring_prior(text))
+
+    def view_answer(self, text: str, view: str | Camera) -> QueryResult:
+        """A view-dependent sentence as seen from ``view``: its VASD from the votes of the
+        ``config.query.view_neighbors`` views nearest ``view`` (camera position and
+        direction; the view itself first), all of them counted, each carried to ``view`` by
+        the rank of the group it names among the head category's groups where the sentence
+        ranks left-right or near-far (``config.query.view_transfer``); beyond the paper."""
+        m = self.config.query.view_neighbors
+        if text not in self._sentence_vasd:
+            self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
+        cam = view if isinstance(view, Camera) else self.scene.camera(view)
+        near = nearest_views(self.model_scene.cameras, cam, m)  # rows of the model views
+        vcfg = self.config.vasd
+        prior = self.referring_prior(text)
+        qcfg = self.config.query
+        head, axis = head_category(text, self.config.labels), viewer_axis(text)
+        transfer = qcfg.view_transfer and head is not None and axis is not None
+        if transfer:  # the head category's groups, as the gate of the referring prior has them
+            col = 1 + list(self.config.labels).index(head)
+            gate_cfg = replace(qcfg, referring_prior="gate")
+            gates = {lv: category_prior(v.distribution(qcfg.topk), col, gate_cfg) > 0
+                     for lv, v in self.label_vasd().items()}
+        local = {}
+        for lv, v in self._sentence_vasd[text].items():
+            votes = v.votes[near]
+            if transfer:
+                votes = self._transferred(lv, votes, near, cam, gates[lv], axis, col)
+            d = aggregate(votes, self.vasd_stats()[lv].visibility[near], (0,), vcfg.sbr)
+            local[lv] = VASD(lv, v.prompts, (0,), d, d[0], votes)
+        return self.score(text, local, 1, allow_empty=True, prior=prior)
+
+    def _transferred(self, lv: str, votes: np.ndarray, near: np.ndarray, cam: Camera, gate: np.ndarray,
+                     axis: str, col: int) -> np.ndarray:
+        """A view-dependent sentence's votes of the ``near`` model views carried to ``cam``
+        by rank along ``axis`` among the groups of ``gate`` ([G] bool: the head category's,
+        label column ``col``; :func:`gaussdet.query.viewpoint.transfer_votes`)."""
+        stats = self.vasd_stats()[lv]
+        centres = self._category_centres(lv, col)
+
+        def candidates(vis: np.ndarray, view: Camera):
+            c = np.nonzero(gate & (vis >= VISIBLE_SHARE))[0]
+            return c, view_order(view, centres[c], axis)
+
+        cams = self.model_scene.cameras
+        near_c = [candidates(stats.visibility[r], cams[r]) for r in near]
+        return transfer_votes(votes, near_c, candidates(self.output_visibility(cam)[lv], cam))
+
+    def _category_centres(self, lv: str, col: int) -> np.ndarray:
+        """[G, 3] where each group of level ``lv`` stands, for ranking it across a view: the
+        mean position of its Gaussians whose label-map votes (summed over the model views) go
+        most to column ``col``, the category ranked. A group also holds the table round an
+        object's base, which pulls its plain mean off the object; a group with no such
+        Gaussian keeps its plain mean."""
+        key = (lv, col)
+        if key not in self._centres:
+            stats = self.vasd_stats()[lv]
+            if lv not in self._label_votes:  # per level: only a grouped Gaussian has votes
+                self._label_votes[lv] = gaussian_votes(stats, self.detections("labels", self.config.labels))
+            votes, means = self._label_votes[lv], self.scene.gaussians.means
+            ids, G = stats.group_ids, stats.num_groups
+            own = (votes.argmax(1) == col) & (votes.sum(1) > 0) & (ids >= 0)
+            has = np.bincount(ids[own], minlength=G) > 0
+            self._centres[key] = np.where(has[:, None], group_centres(means, np.where(own, ids, -1), G),
+                                          group_centres(means, ids, G))
+        return self._centres[key]
+
+    def output_visibility(self, cam: Camera) -> dict[str, np.ndarray]:
+        """Level -> [G] share of each group's Gaussians valid in ``cam`` (as a model view's
+        ``visibility``), from one render there, kept for the run."""
+        key = (cam.name, cam.width, cam.height, cam.viewmat.tobytes())
+        if key not in self._output_visibility:
+            stats = self.vasd_stats()
+            one = compute_levels_view_stats(self.scene_tensors, [cam], {lv: s.group_ids for lv, s in stats.items()},
+                                            self.config.vasd, progress=False)
+            self._output_visibility[key] = {lv: s.visibility[0] for lv, s in one.items()}
+        return self._output_visibility[key]
+
+    def is_view_dependent(self, text: str) -> bool:
+        """Whether ``text``'s masks are answered per view (see :meth:`view_answer`)."""
+        return (self.config.query.view_neighbors > 0 and text not in self.config.labels
+                and view_dependent(text))
+
+    def referring_prior(self, sentence: str) -> dict[str, np.ndarray] | None:
+        """Level -> [G] weights of the groups that may answer ``sentence``: its head
+        category's label score (``config.query.referring_prior``; beyond the paper). None
+        when off or when the sentence names no label."""
+        qcfg = self.config.query
+        if qcfg.referring_prior == "off":
+            return None
+        head = head_category(sentence, self.config.labels)
+        if head is None:
+            return None
+        col = 1 + list(self.config.labels).index(head)
+        return {lv: category_prior(v.distribution(qcfg.topk), col, qcfg) for lv, v in self.label_vasd().items()}
+
+    def prompt_detections(self, text: str) -> Detections:
+        """Detections of one prompt outside the label space."""
+        c = self.config
+        if text in c.referring:
+            return self.detections("referring", c.referring).subset([text])
+        for kind in ("labels", "referring"):
+            det = self.given.get(kind)
+            if det is not None and text in det.prompts:
+                return det.subset([text])
+        if not c.detector.name:
+            raise GaussDetError(f"'{text}' is not in the label space and no detector is configured for this run "
+                                f"(it used detection files); rerun with --detector NAME or add it to --labels")
+        path = self.store.ondemand_path(digest([asdict(replace(c.detector, api_key=None)), text])[:16])
+        return self._detected(f"'{text}'", path, [text], announce=True)

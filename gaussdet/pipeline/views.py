@@ -1,0 +1,140 @@
+"""The views stage of a run: cameras and images for the models, and the model views.
+
+A scene without cameras gets generated views (``OUT/views/``: cameras.json, images,
+views.json); cameras without images get them rendered (``OUT/views/images/``) when a
+model reads them; ``config.model_views`` limits what SAM and the detector see to the
+views :func:`gaussdet.views.choose_views` picks (``OUT/views.json``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+
+from gaussdet.io.scene import Scene
+from gaussdet.pipeline.checks import KINDS, prompts_of
+from gaussdet.store import digest
+from gaussdet.views import GenerateConfig, ViewSelection, ViewsConfig, choose_views, generate_views, render_images
+from gaussdet.views import generate as views_generate
+
+
+class ViewsStage:
+    """The pipeline's views stage (a part of :class:`~gaussdet.pipeline.Pipeline`)."""
+
+    def _with_views(self, scene: Scene) -> Scene:
+        if not scene.cameras:
+            return self._generated_scene(scene)
+        if scene.images_dir is None and self._needs_images():
+            folder = self.store.generated_views_dir / "images"
+            key = digest([self._key("gaussians"), self._key("all_cameras")])
+
+            def render():
+                self.msg.info(f"no images for the {len(scene.cameras)} cameras: rendering them from the Gaussians "
+                              f"into {folder}")
+                render_images(self.scene_tensors, scene.cameras, folder, progress=self.progress, key=key)
+                return folder
+
+            self.store.cached("rendered images", folder, {"key": key}, self._timed("views", render), lambda: folder)
+            return replace(scene, images_dir=folder, meta={**scene.meta, "images": "rendered", "views_key": key})
+        return scene
+
+    def _needs_images(self) -> bool:
+        c = self.config
+        masks = self._groups is None and not c.grouping.given and not c.masks.path and c.masks.source in ("sam",
+                                                                                                        "classical")
+        return masks or bool(c.detector.name and c.detector.name != "simulated")
+
+    def generation_config(self) -> GenerateConfig:
+        """How views are generated for a scene without cameras (``--model-views`` sets
+        their number)."""
+        g = self.config.generated_views
+        return g if self.config.model_views is None else replace(g, count=self.config.model_views)
+
+    def _generated_scene(self, scene: Scene) -> Scene:
+        gcfg = self.generation_config()
+        folder = self.store.generated_views_dir
+        key = digest([self._key("gaussians"), asdict(gcfg), views_generate.RULES_VERSION])
+
+        def load():
+            cams = self.store.load_generated_cameras()
+            if cams is not None:  # the images too, if a run was interrupted while writing them
+                render_images(self.scene_tensors, cams, folder / "images", progress=self.progress, key=key)
+            return cams
+
+        def generate():
+            self.msg.info(f"no cameras: generating {gcfg.count} views from the Gaussians into {folder} "
+                          f"(gaussdet views; {gcfg.size[0]}x{gcfg.size[1]}, fov {gcfg.fov:g} deg)")
+            gv = generate_views(self.scene_tensors, gcfg, folder, progress=self.progress, key=key)
+            cov = gv.selection.coverage
+            self.msg.info(f"generated views: {len(gv.cameras)} kept of {len(gv.selection.candidates)} candidates "
+                          f"({', '.join(f'{n} {f}' for f, n in gv.selection.generated['kept_families'].items())}); "
+                          f"opaque Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
+                          f"{cov['chosen_seen_ge3']:.1%}")
+            return sorted(gv.cameras, key=lambda c: c.name)
+
+        cams = self._timed("views", lambda: self.store.cached("generated views", folder / "views.json",
+                                                              {"key": key}, generate, load))()
+        return replace(scene, cameras=cams, images_dir=folder / "images",
+                       meta={**scene.meta, "camera_source": str(folder / "cameras.json"), "views": "generated",
+                             "views_key": key})
+
+    @property
+    def model_scene(self) -> Scene:
+        """The scene as SAM and the detector see it: its cameras limited to the model views
+        the views stage chose (``config.model_views``; all cameras when None). Masks,
+        detections, grouping and VASD read only these views; output masks are rendered at
+        any camera of :attr:`scene`."""
+        if self._model_scene is None:
+            self._model_scene = self._choose_model_views()
+        return self._model_scene
+
+    def view_selection(self) -> ViewSelection | None:
+        """OUT/views.json's selection (None when every camera is a model view)."""
+        n = self.config.model_views
+        if n is None or n >= len(self.scene.cameras):
+            return None
+        vcfg = ViewsConfig(count=n)
+
+        def choose():
+            return choose_views(self.scene_tensors, self.scene.cameras, vcfg, self.progress)
+
+        return self.store.cached("views", self.store.view_selection_path,
+                                 {"gaussians": self._key("gaussians"), "cameras": self._key("all_cameras"),
+                                  "views": asdict(vcfg)},
+                                 self._timed("views", choose), self.store.load_view_selection,
+                                 self.store.save_view_selection)
+
+    def _choose_model_views(self) -> Scene:
+        n, cams = self.config.model_views, self.scene.cameras
+        if n is not None and n > len(cams):
+            self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
+        sel = self.view_selection()
+        if sel is None:
+            return self.scene
+        keep = set(sel.model_views)
+        scene = replace(self.scene, cameras=[c for c in cams if c.name in keep])
+        cov = sel.coverage
+        self.msg.info(f"model views: {len(scene.cameras)} of {len(cams)} cameras (OUT/views.json); opaque Gaussians "
+                      f"seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / {cov['chosen_seen_ge3']:.1%} "
+                      f"(all cameras: {cov['candidates_seen_ge1']:.1%} / {cov['candidates_seen_ge3']:.1%})")
+        for kind in KINDS:
+            det = self.given.get(kind) if prompts_of(self.config, kind) else None
+            if det is not None:
+                self.given.check_coverage(kind, det, scene.cameras)
+        if self.config.detector.name and self.config.detector.name not in ("simulated",):
+            scene.check_images()
+        return scene
+
+    def plan(self) -> str:
+        """One line: how many images each model is run on (a run's cost is its model calls)."""
+        c, ms = self.config, self.model_scene
+        n, total = len(ms.cameras), len(self.scene.cameras)
+        parts = [f"{n} of {total} views to the models"]
+        if not c.grouping.given and self._groups is None and not c.masks.path:
+            parts.append(f"{c.masks.source} masks on {n} images")
+        for kind in KINDS:
+            prompts = prompts_of(c, kind)
+            if prompts and self.given.get(kind) is None and c.detector.name:
+                # Qwen2.5-VL: one call per image and prompt; open-set detectors batch the prompts
+                parts.append(f"detector {c.detector.name} on {n} images for {len(prompts)} "
+                             f"{'label' if kind == 'labels' else 'sentence'} prompt{'s' * (len(prompts) != 1)}")
+        return "plan: " + "; ".join(parts)
