@@ -8,7 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from gaussdet.cli.options import Help, SEGMENT_FORMATS, SYNTH_PRESETS, command, device_option, seed_option
+from gaussdet.cli.options import SEGMENT_FORMATS, SYNTH_PRESETS, Help, command, device_option, seed_option
+from gaussdet.cli.run import answer_line
 from gaussdet.errors import GaussDetError
 
 
@@ -93,7 +94,7 @@ def cmd_query(args) -> int:
         dt = time.perf_counter() - t
         results[text] = r
         pipe.store.save_scores(text, r.scores)
-        print(f"{text}: {int(r.selected.sum())} Gaussians selected ({dt * 1000:.0f} ms)")
+        print(answer_line(text, r) + ("" if r.reason else f" ({dt * 1000:.0f} ms)"))
     if args.segments:
         fmt = args.segment_format or pipe.config.segment_format
         for q, r in results.items():
@@ -101,6 +102,7 @@ def cmd_query(args) -> int:
     if args.remove:
         from gaussdet.io.splats import write_gaussians
 
+        pipe.check_not_an_input(args.out_file)
         r = results[args.text[0]]
         path = write_gaussians(args.out_file, pipe.scene.gaussians.subset(~r.selected))
         print(f"wrote {len(pipe.scene.gaussians) - int(r.selected.sum())} Gaussians (without '{args.text[0]}') -> {path}")

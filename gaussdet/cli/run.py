@@ -132,9 +132,14 @@ def cmd_run(args) -> int:
     res = Pipeline(open_scene(cfg.scene), cfg, args.out).run()
     print(f"answered {len(res.results)} queries -> {args.out} (scores/, segments/, masks/, overlays/)")
     for q, r in res.results.items():
-        print(f"  {q}: {int(r.selected.sum())} Gaussians selected")
+        print(f"  {answer_line(q, r)}")
     print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.timings.items()))
     return 0
+
+
+def answer_line(text: str, r) -> str:
+    """One line for one answer: what it selects, or why it selects nothing."""
+    return f"{text}: {r.reason}" if r.reason else f"{text}: {int(r.selected.sum())} Gaussians selected"
 
 
 class _ManifestParser(argparse.ArgumentParser):

@@ -41,23 +41,16 @@ def nearest_views(cameras, cam, m: int) -> np.ndarray:
 class Answers:
     """The pipeline's answers (a part of :class:`~gaussdet.pipeline.Pipeline`)."""
 
-    def score(self, text: str, vasds: dict[str, VASD], col: int, allow_empty: bool = False,
+    def score(self, text: str, vasds: dict[str, VASD], col: int,
               prior: dict[str, np.ndarray] | None = None) -> QueryResult:
-        """Per-Gaussian scores of column ``col`` of ``vasds`` (supplementary B).
-        ``allow_empty``: no supporting group gives an empty answer with a warning;
+        """Per-Gaussian scores of column ``col`` of ``vasds`` (supplementary B); a text no
+        group supports gets an empty answer that says why (``QueryResult.reason``).
         ``prior``: level -> [G] weights of the groups (the referring prior)."""
         qcfg = self.config.query
         dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
         index = self.neighbor_index() if qcfg.bilateral else None
         levels = {lv: s.group_ids for lv, s in self.vasd_stats().items()}
-        try:
-            return score_query(text, levels, dists, col, index, qcfg, prior)
-        except GaussDetError:
-            if not allow_empty:
-                raise
-            self.msg.warning(f"no instance group supports '{text}'; its masks are empty")
-            n = len(self.scene.gaussians)
-            return QueryResult(text, np.zeros(n, np.float32), np.zeros(n, bool), {})
+        return score_query(text, levels, dists, col, index, qcfg, prior)
 
     def answer(self, text: str) -> QueryResult:
         """Any text: a label from the label space, a sentence the run detected, or a new
@@ -99,7 +92,7 @@ class Answers:
                 votes = self._transferred(lv, votes, near, cam, gates[lv], axis, col)
             d = aggregate(votes, self.vasd_stats()[lv].visibility[near], (0,), vcfg.sbr)
             local[lv] = VASD(lv, v.prompts, (0,), d, d[0], votes)
-        return self.score(text, local, 1, allow_empty=True, prior=prior)
+        return self.score(text, local, 1, prior=prior)
 
     def _transferred(self, lv: str, votes: np.ndarray, near: np.ndarray, cam: Camera, gate: np.ndarray,
                      axis: str, col: int) -> np.ndarray:

@@ -30,7 +30,8 @@ class Selection:
     """The Gaussians a text selects.
 
     gaussians: [N] bool; scores: [N] float32 filtered score in [0, 1];
-    group_scores: level -> [G] the groups' scores before thresholding.
+    group_scores: level -> [G] the groups' scores before thresholding. A text the scene
+    does not hold selects nothing: ``empty`` is True and ``reason`` says why.
     """
 
     text: str
@@ -38,6 +39,12 @@ class Selection:
     scores: np.ndarray
     group_scores: dict
     pipeline: object = field(repr=False)  # the Pipeline that answered
+    reason: str | None = None  # why nothing is selected (None when something is)
+
+    @property
+    def empty(self) -> bool:
+        """True when nothing in the scene answers the text (see :attr:`reason`)."""
+        return not bool(self.gaussians.any())
 
     @property
     def model(self) -> GaussianModel:
@@ -52,7 +59,8 @@ class Selection:
     def save(self, path, remove: bool = False, format: str | None = None) -> Path:
         """Write the selected Gaussians (``remove=True``: every other Gaussian) in the
         format the name asks for (``.ply``, ``.compressed.ply``, ``.spz``, ``.sog``) or
-        ``format``; atomically."""
+        ``format``; atomically. An input of the run is never written over."""
+        self.pipeline.check_not_an_input(path)
         return write_gaussians(path, self.rest if remove else self.model, format)
 
     def save_ply(self, path) -> Path:

@@ -140,6 +140,23 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
 
         return timed
 
+    def inputs(self) -> set[Path]:
+        """The files and folders this run reads (resolved): what an output must not replace."""
+        sc, c = self.scene, self.config
+        paths = [sc.ply_path, sc.meta.get("camera_source"), c.detector.detections, c.detector.referring_detections,
+                 c.grouping.given, c.masks.path, c.masks.checkpoint, sc.images_dir]
+        if sc.source is not None:
+            paths += [sc.source.path, sc.source.cameras]
+        return {Path(p).resolve() for p in paths if p}
+
+    def check_not_an_input(self, path) -> None:
+        """Refuse to write ``path`` when it is an input of this run, or a file that exists
+        inside an input folder (the images, the masks, the scene folder)."""
+        p = Path(path).resolve()
+        for q in self.inputs():
+            if p == q or (p.exists() and q.is_dir() and q in p.parents):
+                raise GaussDetError("refusing to write over an input of this run (give another output file)", path)
+
     # -- content keys -----------------------------------------------------------------------
     def _key(self, part: str) -> str:
         """Content fingerprints of the inputs, computed once per pipeline."""
@@ -164,7 +181,7 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
     def query(self, text: str) -> Selection:
         """The Gaussians ``text`` selects (see :class:`Selection`)."""
         r = self.answer(text)
-        return Selection(r.query, r.selected, r.scores, r.group_scores, self)
+        return Selection(r.query, r.selected, r.scores, r.group_scores, self, reason=r.reason)
 
     def answer_queries(self, save_vasd: bool = True) -> dict[str, QueryResult]:
         """Every query and referring sentence of the config."""
@@ -178,11 +195,11 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
         self._label_vasd = vasds
         t = time.perf_counter()
         labels = list(c.labels)
-        results = {q: self.score(q, vasds, 1 + labels.index(q), allow_empty=True) for q in c.query_texts}
+        results = {q: self.score(q, vasds, 1 + labels.index(q)) for q in c.query_texts}
         if c.referring:
             rdet = self.detections("referring", c.referring)
             for s in c.referring:
-                results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1, allow_empty=True,
+                results[s] = self.score(s, self.vasd(stats, rdet.subset([s])), 1,
                                         prior=self.referring_prior(s))
         self._time("queries", t)
         self.store.fingerprints.flush()  # digests computed this run, also when every stage was reused

@@ -173,7 +173,8 @@ class Stages:
             # the repaired stats' too: kept for the view transfer's category centres
             self._label_votes[lv] = votes = gaussian_votes(vs, det)
             out[lv] = repaired_stats(vs, split_groups(vs.group_ids, votes, means, rc))
-            self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
+            if out[lv].num_groups != vs.num_groups:  # said when it split something
+                self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
         return out
 
     def vasd(self, stats: dict[str, ViewStats], det: Detections) -> dict[str, VASD]:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gaussdet.errors import ConfigError, GaussDetError
+from gaussdet.errors import ConfigError
 from gaussdet.query.knn import NeighborIndex
 
 
@@ -66,6 +66,11 @@ class QueryResult:
     scores: np.ndarray  # [N] final (filtered) score in [0, 1]
     selected: np.ndarray  # [N] bool
     group_scores: dict  # level -> [G] score before thresholding
+    reason: str | None = None  # why nothing is selected (None when something is)
+
+    @property
+    def empty(self) -> bool:
+        return not bool(self.selected.any())
 
 
 def group_score(dist: np.ndarray, col: int, norm: str) -> np.ndarray:
@@ -95,15 +100,19 @@ def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.n
         gs[lv] = g
         s += np.where(ids >= 0, g[np.maximum(ids, 0)], 0.0)
     s /= len(levels)
+    best = float(s.max()) if n else 0.0
     s[s < cfg.threshold] = 0.0
-    lo, hi = s.min(), s.max()
-    if hi <= 0:
-        raise GaussDetError(f"no instance group supports the query '{query}' (every score is below {cfg.threshold})")
+    lo, hi = (s.min(), s.max()) if n else (0.0, 0.0)
+    if hi <= 0:  # nothing here answers it: an empty answer, and why
+        return QueryResult(query, np.zeros(n, np.float32), np.zeros(n, bool), gs,
+                           f"nothing in this scene supports it; best group {best:.2f} < {cfg.threshold:g}")
     s = (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
     if cfg.bilateral and index is not None:
         sigma_s = cfg.sigma_spatial if cfg.sigma_spatial is not None else cfg.sigma_spatial_scale * index.median_nn
         s = bilateral_filter(s, index, sigma_s, cfg.sigma_range)
-    return QueryResult(query, s.astype(np.float32), s >= cfg.select_threshold, gs)
+    sel = s >= cfg.select_threshold
+    reason = None if sel.any() else f"no Gaussian reaches the selection threshold {cfg.select_threshold:g}"
+    return QueryResult(query, s.astype(np.float32), sel, gs, reason)
 
 
 def category_prior(dist: np.ndarray, col: int, cfg: QueryConfig) -> np.ndarray:

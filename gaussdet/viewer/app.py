@@ -159,6 +159,10 @@ class GaussDetViewer:
             self.log(f"viewer: {e}")
             self.highlight(None)
             return
+        if self.result.reason:  # nothing here answers it: say why
+            self.status.content = f"**No answer:** {text}: {self.result.reason}"
+            self.highlight(None)
+            return
         if text not in self.history:
             self.history.append(text)
             self.labels.options = ["(pick)"] + self.labels_ + [h for h in self.history if h not in self.labels_]

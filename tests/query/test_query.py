@@ -1,8 +1,6 @@
 
 import numpy as np
-import pytest
 
-from gaussdet.errors import GaussDetError
 from gaussdet.query import NeighborIndex, QueryConfig, score_query
 from gaussdet.query.score import bilateral_filter, group_score
 
@@ -20,8 +18,10 @@ def test_score_pipeline_threshold_minmax_and_levels():
     # mean over levels: [1, 1, 0.8, 0.3, 0] -> 0.3 < 0.5 is zeroed -> min-max over all (min 0): unchanged
     np.testing.assert_allclose(r.scores, [1, 1, 0.8, 0, 0], atol=1e-6)
     np.testing.assert_array_equal(r.selected, [True, True, True, False, False])
-    with pytest.raises(GaussDetError, match="no instance group supports"):
-        score_query("q", levels, {k: np.array([[1.0, 0.0], [1.0, 0.0]]) for k in levels}, 1, None, QueryConfig())
+    # no group supports it: an empty answer that says why, not an error
+    e = score_query("q", levels, {k: np.array([[1.0, 0.0], [0.7, 0.3]]) for k in levels}, 1, None, QueryConfig())
+    assert e.empty and not e.scores.any() and e.reason == "nothing in this scene supports it; best group 0.43 < 0.5"
+    assert r.reason is None and not r.empty
 
 
 def test_bilateral_filter_matches_dense_formula():

@@ -1,0 +1,65 @@
+"""Answers to texts the scene does not hold: an empty selection that says why, the same
+from `gaussdet run`, `gaussdet query` and the API (#38)."""
+
+import json
+
+import pytest
+
+from gaussdet.cli import main
+from gaussdet.pipeline import Pipeline
+from tests.helpers import tiny_synth_scene
+
+
+@pytest.fixture(scope="module")
+def run_with_giraffe(tmp_path_factory):
+    """A run whose label space holds 'giraffe', of which the detection file has no box."""
+    root = tmp_path_factory.mktemp("absent")
+    sc, gt, ids = tiny_synth_scene(root, seed=6)
+    labels = gt["object_categories"]
+    dets = root / "dets.json"
+    assert main(["detect", str(sc), "--detector", "simulated", "--prompts", ";".join(labels), "--out", str(dets)]) == 0
+    coco = json.loads(dets.read_text())
+    coco["categories"].append({"id": max(c["id"] for c in coco["categories"]) + 1, "name": "giraffe"})
+    dets.write_text(json.dumps(coco))
+    return {"scene": sc, "ids": ids, "dets": dets, "labels": labels, "out": root / "out"}
+
+
+def _reason_line(text: str, name: str) -> str:
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip().startswith(f"{name}: ")]
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+def test_run_query_and_api_answer_an_absent_label_alike(run_with_giraffe, capsys):
+    r = run_with_giraffe
+    capsys.readouterr()
+    assert main(["run", str(r["scene"]), "--out", str(r["out"]), "--groups", str(r["ids"]), "--detections",
+                 str(r["dets"]), "--labels", ";".join(r["labels"] + ["giraffe"])]) == 0
+    run_line = _reason_line(capsys.readouterr().out, "giraffe")
+    assert run_line.startswith("giraffe: nothing in this scene supports it; best group 0.00 < 0.5"), run_line
+    assert main(["query", str(r["out"]), "giraffe", r["labels"][0]]) == 0
+    out = capsys.readouterr()
+    assert _reason_line(out.out, "giraffe") == run_line and "error" not in out.err
+    assert "Gaussians selected" in _reason_line(out.out, r["labels"][0])  # an absent query blocks no other
+    sel = Pipeline.open(r["out"]).query("giraffe")
+    assert sel.empty and not sel.gaussians.any() and f"giraffe: {sel.reason}" == run_line
+    present = Pipeline.open(r["out"]).query(r["labels"][0])
+    assert not present.empty and present.reason is None
+
+
+def test_query_remove_refuses_to_write_over_an_input(run_with_giraffe, capsys):
+    """#42: the run's own scene file given as --out of --remove is refused, untouched."""
+    r = run_with_giraffe
+    if not (r["out"] / "run.json").is_file():
+        assert main(["run", str(r["scene"]), "--out", str(r["out"]), "--groups", str(r["ids"]), "--detections",
+                     str(r["dets"]), "--labels", ";".join(r["labels"])]) == 0
+    pipe = Pipeline.open(r["out"])
+    ply = pipe.scene.ply_path
+    before = ply.read_bytes()
+    capsys.readouterr()
+    assert main(["query", str(r["out"]), r["labels"][0], "--remove", "--out", str(ply)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "input of this run" in err and str(ply) in err
+    assert ply.read_bytes() == before
+    with pytest.raises(Exception, match="input of this run"):
+        pipe.query(r["labels"][0]).save(ply, remove=True)
