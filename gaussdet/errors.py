@@ -7,6 +7,7 @@ The command line prints that line and exits with status 2, without a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import zipfile
 
@@ -19,6 +20,18 @@ class GaussDetError(Exception):
         full = f"{self.path}: {message}" if self.path is not None else message
         # One line, whatever the underlying library said.
         super().__init__(" ".join(str(full).split()))
+
+
+@contextlib.contextmanager
+def about(path: str | os.PathLike | None):
+    """Inside, a GaussDetError that names no file is said of ``path`` (the input the work
+    is on: a views stage refusing a splat names the splat)."""
+    try:
+        yield
+    except GaussDetError as e:
+        if e.path is None and path is not None:
+            raise GaussDetError(str(e), path) from None
+        raise
 
 
 class ConfigError(GaussDetError, ValueError):

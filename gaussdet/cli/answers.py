@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from gaussdet.cli.options import SEGMENT_FORMATS, SYNTH_PRESETS, Help, command, device_option, seed_option
+from gaussdet.cli.options import SEGMENT_FORMATS, SYNTH_PRESETS, Help, command, device_option, seed_option, share
 from gaussdet.cli.run import answer_line
 from gaussdet.errors import GaussDetError
 
@@ -18,7 +18,7 @@ def register(sub) -> None:
                 'gaussdet query out/garden "vase" "the small pot" --segments --output-views DSC07956', cmd_query)
     p.add_argument("out", help="a folder processed by 'gaussdet run'")
     p.add_argument("text", nargs="+", help="queries")
-    p.add_argument("--threshold", type=float, help="selection threshold on the filtered score (default: 0.5)")
+    p.add_argument("--threshold", type=share, help="selection threshold on the filtered score (default: 0.5)")
     p.add_argument("--segments", action="store_true", help="write segments/<query>.<format>")
     p.add_argument("--segment-format", choices=SEGMENT_FORMATS, help="for --segments (default: the run's)")
     p.add_argument("--remove", action="store_true",

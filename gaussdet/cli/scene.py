@@ -8,7 +8,7 @@ from pathlib import Path
 
 from gaussdet.cli.options import (SYNTH_PRESETS, clean, command, generate_config, generate_options, scene_config,
                                   scene_options, seed_option, set_threads, threads_option, view_count)
-from gaussdet.errors import GaussDetError
+from gaussdet.errors import GaussDetError, about
 
 
 def register(sub) -> None:
@@ -60,15 +60,20 @@ def cmd_info(args) -> int:
         info["alignment"] = clean(chk)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
-    framing = None
+    framing = no_views = None
     if not scene.cameras:  # what 'gaussdet run' would generate
         from gaussdet.views.generate import GenerateConfig, frame_scene
 
         gcfg, g = GenerateConfig(), scene.gaussians
-        framing = frame_scene(g.means, g.opacities, gcfg, g.scales)
+        try:
+            framing = frame_scene(g.means, g.opacities, gcfg, g.scales)
+        except GaussDetError as e:  # info describes the file; only a run would fail
+            no_views = str(e)
     if args.json:
         if framing is not None:
             info["generated_views"] = {"count": gcfg.count, **framing.to_json()}
+        elif no_views:
+            info["generated_views"] = {"count": 0, "why": no_views}
         print(json.dumps(info))
         return 0
     for k, v in clean(info).items():
@@ -85,6 +90,9 @@ def cmd_info(args) -> int:
         print(f"{'generated views':>18}: {describe(framing, gcfg)}")
         verdict = (f"Gaussians only: 'gaussdet run' generates {gcfg.count} views into OUT/views/ ('gaussdet views "
                    f"SCENE --out V' makes them alone; or give --cameras FILE)")
+    elif no_views:
+        print(f"{'generated views':>18}: none ({no_views})")
+        verdict = "no views can be generated of these Gaussians; give --cameras FILE to use cameras of your own"
     elif warnings:
         verdict = "check the warnings above before running GaussDet"
     else:
@@ -98,12 +106,16 @@ def cmd_views(args) -> int:
     from gaussdet.views.generate import generate_views
 
     cfg = generate_config(args, args.count)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():  # before any render
+        raise GaussDetError("the output folder is an existing file, not a folder", out)
     scene = open_scene(scene_config(args))
     if scene.cameras:
         print(f"note: {args.scene} has {len(scene.cameras)} cameras of its own; generating views from its Gaussians "
               f"anyway")
     set_threads(args.threads)
-    gv = generate_views(scene.gaussians, cfg, args.out, progress=True)
+    with about(scene.ply_path):
+        gv = generate_views(scene.gaussians, cfg, out, progress=True)
     cov, fr = gv.selection.coverage, gv.framing
     kept = ", ".join(f"{n} {f}" for f, n in gv.selection.generated["kept_families"].items())
     print(f"wrote {len(gv.cameras)} views ({kept}) of {len(gv.selection.candidates)} candidates -> {args.out} "

@@ -118,12 +118,14 @@ def load_cameras(path: str | os.PathLike) -> list[Camera]:
 
 
 ROTATION_TOL = 1e-3  # max |R R^T - I|: JSON files round, real rotations stay far inside
+MAX_SIDE = 16384  # pixels: an image side beyond any camera's; a render allocates side x side before it starts
 
 
 def check_cameras(cams: list[Camera], path) -> None:
     """Refuse, naming the camera, values that would silently break everything later:
     non-finite poses or intrinsics, a rotation that is not orthonormal (beyond
-    ``ROTATION_TOL``) or is a reflection, focal lengths <= 0, image sizes < 1."""
+    ``ROTATION_TOL``) or is a reflection, focal lengths <= 0, image sizes < 1 or above
+    ``MAX_SIDE``."""
     for c in cams:
         def bad(what):
             raise GaussDetError(f"camera '{c.name}': {what}", path)
@@ -131,6 +133,8 @@ def check_cameras(cams: list[Camera], path) -> None:
         if not (isinstance(c.width, (int, np.integer)) and isinstance(c.height, (int, np.integer))) \
                 or c.width < 1 or c.height < 1:
             bad(f"image size {c.width}x{c.height} (width and height must be >= 1)")
+        if c.width > MAX_SIDE or c.height > MAX_SIDE:
+            bad(f"image size {c.width}x{c.height} (width and height must be at most {MAX_SIDE})")
         if not np.isfinite(c.viewmat).all():
             bad("position or rotation is NaN or Inf")
         if not np.isfinite(c.K).all():

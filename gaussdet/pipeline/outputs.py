@@ -98,6 +98,8 @@ class Outputs:
         model), in the scene's frame: novel views, or a bare splat's original captures.
         ``names``: only these (each must be in the file)."""
         cams = sorted(load_cameras(path), key=lambda c: c.name)
+        if not cams:
+            raise GaussDetError("the camera file holds no camera", path)
         if names is not None:
             by = {c.name: c for c in cams}
             missing = [n for n in names if n not in by]

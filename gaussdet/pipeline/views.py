@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, replace
 
+from gaussdet.errors import about
 from gaussdet.io.scene import Scene
 from gaussdet.pipeline.checks import KINDS, prompts_of
 from gaussdet.store import digest
@@ -69,10 +70,13 @@ class ViewsStage:
                           f"({', '.join(f'{n} {f}' for f, n in gv.selection.generated['kept_families'].items())}); "
                           f"opaque Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
                           f"{cov['chosen_seen_ge3']:.1%}")
-            return sorted(gv.cameras, key=lambda c: c.name)
+            # the cameras as cameras.json gives them back, as every later run reads them: a
+            # pose that moved by 4e-16 in the text would change their key and redo every stage
+            return self.store.load_generated_cameras() or sorted(gv.cameras, key=lambda c: c.name)
 
-        cams = self._timed("views", lambda: self.store.cached("generated views", folder / "views.json",
-                                                              {"key": key}, generate, load))()
+        with about(scene.ply_path):  # a splat the views stage refuses is named
+            cams = self._timed("views", lambda: self.store.cached("generated views", folder / "views.json",
+                                                                  {"key": key}, generate, load))()
         return replace(scene, cameras=cams, images_dir=folder / "images",
                        meta={**scene.meta, "camera_source": str(folder / "cameras.json"), "views": "generated",
                              "views_key": key})
@@ -108,15 +112,18 @@ class ViewsStage:
         if n is not None and n > len(cams):
             self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
         sel = self.view_selection()
-        if sel is None:
+        if n is None:  # every camera; their detections and images were checked before the views stage
             return self.scene
-        keep = set(sel.model_views)
-        scene = replace(self.scene, cameras=[c for c in cams if c.name in keep])
-        cov = sel.coverage
-        self.msg.info(f"model views: {len(scene.cameras)} of {len(cams)} cameras (OUT/views.json); opaque Gaussians "
-                      f"seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / {cov['chosen_seen_ge3']:.1%} "
-                      f"(all cameras: {cov['candidates_seen_ge1']:.1%} / {cov['candidates_seen_ge3']:.1%})")
-        for kind in KINDS:
+        scene = self.scene
+        if sel is not None:
+            keep = set(sel.model_views)
+            scene = replace(self.scene, cameras=[c for c in cams if c.name in keep])
+            cov = sel.coverage
+            self.msg.info(f"model views: {len(scene.cameras)} of {len(cams)} cameras (OUT/views.json); opaque "
+                          f"Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
+                          f"{cov['chosen_seen_ge3']:.1%} (all cameras: {cov['candidates_seen_ge1']:.1%} / "
+                          f"{cov['candidates_seen_ge3']:.1%})")
+        for kind in KINDS:  # a budget's views, all of them or not: their detections must be there
             det = self.given.get(kind) if prompts_of(self.config, kind) else None
             if det is not None:
                 self.given.check_coverage(kind, det, scene.cameras)

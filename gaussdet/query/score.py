@@ -21,6 +21,7 @@ import numpy as np
 
 from gaussdet.errors import ConfigError
 from gaussdet.query.knn import NeighborIndex
+from gaussdet.utils.params import Real, validate
 
 
 @dataclass(frozen=True)
@@ -45,15 +46,17 @@ class QueryConfig:
     # it names among the head category's (query/viewpoint.py; beyond the paper).
     view_transfer: bool = True
 
+    _constraints = {"threshold": Real(0, 1), "select_threshold": Real(0, 1), "prior_threshold": Real(0, 1),
+                    "sigma_range": Real(0, closed="neither"), "sigma_spatial_scale": Real(0, closed="neither")}
+
     def __post_init__(self):
+        validate(self, self._constraints)
         if self.score_norm not in ("max", "sum"):
             raise ConfigError(f"score_norm must be 'max' or 'sum', got '{self.score_norm}'")
         if self.referring_prior not in ("off", "gate", "soft"):
             raise ConfigError(f"referring_prior must be off, gate or soft, got '{self.referring_prior}'")
         if self.view_neighbors < 0:
             raise ConfigError(f"view_neighbors must be >= 0, got {self.view_neighbors}")
-        if not 0 <= self.prior_threshold <= 1:
-            raise ConfigError(f"prior_threshold must be in [0, 1], got {self.prior_threshold}")
 
     def paper(self) -> "QueryConfig":
         """The paper's choices: referring expressions without a prior, one 3D answer each."""

@@ -191,7 +191,9 @@ def frame_scene(means: np.ndarray, opacities: np.ndarray, config: GenerateConfig
     weight = np.bincount(part, weights=counts * dense_cell, minlength=n_parts + 1)
     keep_part = weight >= 0.05 * weight[1:].sum()
     keep_part[0] = False
-    core = bulk[keep_part[part][inv.reshape(-1)]]
+    # no part holding 5% (points spread evenly through a volume, or a few hundred): no core,
+    # and the whole bulk frames the views
+    core = bulk[keep_part[part][inv.reshape(-1)]] if keep_part.any() else bulk
     clo, chi = np.percentile(core, [2, 98], axis=0)
     # what frames a view: the opaque Gaussians within the core's box grown by a twentieth
     # a side (the core's edges are thinner than its middle, and must not be cut)

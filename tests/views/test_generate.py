@@ -200,6 +200,7 @@ def test_run_on_a_scene_without_cameras_and_masks_at_the_original_cameras(bare, 
                  "--detector", "simulated", "--iterations", "60", "--model-views", "12", "--view-size", "128", "96",
                  "--fov", "58"]) == 0
     text = capsys.readouterr().out
+    made = {p: p.stat().st_mtime_ns for p in out.rglob("*.key")}
     assert "no cameras: generating 12 views from the Gaussians" in text and "SIMULATED" in text
     assert "plan: 12 of 12 views to the models" in text
     cams = sorted(load_cameras(out / "views" / "cameras.json"), key=lambda c: c.name)
@@ -214,9 +215,11 @@ def test_run_on_a_scene_without_cameras_and_masks_at_the_original_cameras(bare, 
     assert m.shape == (96, 128)
     miou = evaluate_lerf_ovs(masks, sc / "gt" / "lerf_ovs")["miou"]
     assert miou > 0.5, miou
-    # a rerun reuses the generated views (same cameras, nothing regenerated)
+    # a rerun reuses the generated views (same cameras, nothing regenerated), and every stage
+    # after them: the cameras' key survives their round trip through cameras.json (#42)
     assert main(["query", str(out), gt["object_categories"][0]]) == 0
     assert "generating" not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in made} == made
 
 
 def test_damaged_generated_cameras_are_made_again(bare, tmp_path, caplog):

@@ -73,7 +73,7 @@ def detect_format(path: str | os.PathLike) -> str:
         raise GaussDetError("file not found", path)
     try:
         with open(path, "rb") as f:
-            head = f.read(4096)
+            head = f.read(1 << 16)  # a PLY header with long comments still ends inside it
     except OSError as e:
         raise GaussDetError(f"cannot read ({e.strerror or e})", path) from None
     name = path.name.lower()

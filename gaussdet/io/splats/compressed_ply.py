@@ -34,7 +34,7 @@ def read(path: str | os.PathLike) -> GaussianModel:
     path = Path(path)
     n = check(path)
     try:
-        d = gsply.plyread(path)
+        d = gsply.plyread(path) if _in_order(path) else gsply.decompress_from_bytes(_reordered(path))
     except Exception as e:  # gsply raises ValueError, struct.error, IndexError... on bad data
         raise GaussDetError(f"unreadable compressed PLY ({type(e).__name__}: {e})", path) from None
     if len(d.means) != n:
@@ -73,6 +73,32 @@ def check(path: Path) -> int:
     return n
 
 
+_ORDER = ("chunk", "vertex", "sh")  # the order PlayCanvas writes, which gsply's decoder reads by position
+
+
+def _in_order(path: Path) -> bool:
+    names = [e[0] for e in _header(path)[1]]
+    return names == [e for e in _ORDER if e in names]
+
+
+def _reordered(path: Path) -> bytes:
+    """The file with its elements in PlayCanvas's order (a PLY may list them in any order:
+    they are read by name)."""
+    start, elements = _header(path)
+    data = path.read_bytes()
+    blocks, at = {}, start
+    for name, count, props in elements:
+        size = count * sum(_SIZES[t] for _, t in props)
+        blocks[name] = (count, props, data[at:at + size])
+        at += size
+    head = ["ply", "format binary_little_endian 1.0"]
+    for name in (e for e in _ORDER if e in blocks):
+        count, props, _ = blocks[name]
+        head += [f"element {name} {count}"] + [f"property {t} {p}" for p, t in props]
+    body = b"".join(blocks[e][2] for e in _ORDER if e in blocks)
+    return ("\n".join(head) + "\nend_header\n").encode("ascii") + body
+
+
 def _header(path: Path) -> tuple[int, list[tuple[str, int, list[tuple[str, str]]]]]:
     with open(path, "rb") as f:
         head = f.read(1 << 16)
@@ -86,6 +112,11 @@ def _header(path: Path) -> tuple[int, list[tuple[str, int, list[tuple[str, str]]
     for ln in lines:
         parts = ln.split()
         if parts[:1] == ["element"] and len(parts) == 3:
+            if not parts[2].isdigit():
+                raise GaussDetError(f"compressed PLY element '{parts[1]}' has count '{parts[2]}', not a whole number",
+                                    path)
+            if parts[1] in [e[0] for e in elements]:
+                raise GaussDetError(f"compressed PLY has two '{parts[1]}' elements", path)
             elements.append((parts[1], int(parts[2]), []))
         elif parts[:1] == ["property"] and elements:
             if len(parts) != 3 or parts[1] not in _SIZES:

@@ -1,8 +1,12 @@
 """Niantic SPZ (``.spz``), through gsply.
 
-Versions 1-3 are one gzip stream (16-byte header, then positions as 24-bit fixed point,
+Versions 2-3 are one gzip stream (16-byte header, then positions as 24-bit fixed point,
 alphas, colours, log-scales, rotations, SH); version 4 is an uncompressed 32-byte
-header and a table of ZSTD streams. gsply decodes both exactly as splat-transform does
+header and a table of ZSTD streams. Version 1 (float16 positions) is refused by name.
+Before a gzip stream is decoded its header's count is bounded by what the file can hold
+(gzip expands at most 1032x), and the stream is read in pieces up to the size that count
+implies: a payload longer or shorter than its header says is refused, never read as
+another count of Gaussians. gsply decodes both exactly as splat-transform does
 (checked in the tests): colour ``f_dc = (b / 255 - 0.5) / 0.15``, SH ``(b - 128) / 128``
 stored coefficient-major, v3-4 rotations as 32-bit smallest three over (x, y, z, w).
 The data are kept in the frame they were written in: splat-transform and Niantic's
@@ -52,10 +56,48 @@ def version(path: str | os.PathLike) -> int:
     return v
 
 
+GZIP_MAX_RATIO = 1032  # deflate's limit: one stored byte expands to at most this many
+_SH_DIM = {0: 0, 1: 3, 2: 8, 3: 15}
+
+
+def check_gzip_payload(path: Path, v: int) -> int:
+    """The point count of a gzip SPZ (v2-3), after checking that its payload holds exactly
+    what the header declares; read in 1 MB pieces, never more than that size plus one."""
+    if v == 1:
+        raise GaussDetError("SPZ version 1 (float16 positions) is not read; rewrite it as version 2 or 3 "
+                            "(Niantic's spz tools)", path)
+    try:
+        with gzip.open(path, "rb") as f:
+            head = f.read(16)
+            n, deg = struct.unpack_from("<I", head, 8)[0], head[12]
+            if deg not in _SH_DIM:
+                raise GaussDetError(f"SPZ SH degree {deg} is not supported (0-3)", path)
+            expected = 16 + n * (9 + 1 + 3 + 3 + (4 if v >= 3 else 3) + 3 * _SH_DIM[deg])
+            if expected > GZIP_MAX_RATIO * path.stat().st_size + 64:
+                raise GaussDetError(f"SPZ header declares {n} Gaussians ({expected} bytes), more than a file of "
+                                    f"{path.stat().st_size} bytes can hold", path)
+            got = 16
+            while got <= expected:
+                piece = f.read(min(1 << 20, expected + 1 - got))
+                if not piece:
+                    break
+                got += len(piece)
+    except (OSError, EOFError, zlib.error) as e:
+        raise GaussDetError(f"damaged SPZ file ({type(e).__name__}: {e})", path) from None
+    if got != expected:
+        what = "more" if got > expected else f"{got}"
+        raise GaussDetError(f"SPZ payload holds {what} bytes, its header's {n} Gaussians take {expected}", path)
+    return n
+
+
 def read(path: str | os.PathLike) -> GaussianModel:
     """Gaussians from an SPZ file (SH degree 0-3)."""
     path = Path(path)
-    version(path)
+    v = version(path)
+    with open(path, "rb") as f:
+        gz = f.read(2) == b"\x1f\x8b"
+    if gz:
+        check_gzip_payload(path, v)
     try:
         d = gsply.read_spz(path)
     except Exception as e:  # gsply raises ValueError, EOFError, zstd/zlib errors on bad data
