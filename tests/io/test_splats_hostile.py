@@ -2,8 +2,11 @@
 file, exit 2, no traceback, or, where the file is valid but unusual, the right decode."""
 
 import gzip
+import json
 import struct
+import time
 import tracemalloc
+import zipfile
 
 import numpy as np
 import pytest
@@ -99,3 +102,101 @@ def test_spz_whose_header_disagrees_with_its_payload(tmp_path, n, match):
 def test_spz_version_1_is_refused_by_name(tmp_path):
     with pytest.raises(GaussDetError, match="version 1 .float16 positions. is not read"):
         read_gaussians(_spz_with(tmp_path, version=1))
+
+
+# -- SOG ----------------------------------------------------------------------------------------------
+SOG = SPLATS / "donut.sog"
+
+
+def _sog(tmp, meta_edit=None, entries=None, name="x.sog", raw_meta=None):
+    """donut.sog with its meta.json edited (``meta_edit(meta)``) or replaced (``raw_meta``),
+    and entries replaced or added (``entries``: name -> bytes)."""
+    p = tmp / name
+    with zipfile.ZipFile(SOG) as zin, zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as zout:
+        files = {n: zin.read(n) for n in zin.namelist()}
+        meta = json.loads(files["meta.json"])
+        if meta_edit:
+            meta_edit(meta)
+        files["meta.json"] = raw_meta if raw_meta is not None else json.dumps(meta).encode()
+        files.update(entries or {})
+        for n, data in files.items():
+            zout.writestr(n, data)
+    return p
+
+
+def _webp_header_size(data: bytes, w: int, h: int) -> bytes:
+    """A lossless WebP whose VP8L header claims w x h (its pixels unchanged)."""
+    i = data.index(b"VP8L") + 8
+    assert data[i] == 0x2F
+    bits = struct.unpack_from("<I", data, i + 1)[0]
+    bits = (bits & ~0x0FFFFFFF) | (w - 1) | ((h - 1) << 14)
+    return data[:i + 1] + struct.pack("<I", bits) + data[i + 5:]
+
+
+def _set(path: str, value):
+    def edit(meta):
+        *parents, last = path.split(".")
+        d = meta
+        for k in parents:
+            d = d[k]
+        d[last] = value
+    return edit
+
+
+SOG_BAD = {
+    "mins as strings": (lambda t: _sog(t, _set("means.mins", ["a", "b", "c"])), "'means.mins' must be 3 numbers"),
+    "mins too short": (lambda t: _sog(t, _set("means.mins", [0.0, 1.0])), "'means.mins' must be 3 numbers"),
+    "string in a codebook": (lambda t: _sog(t, lambda m: m["scales"]["codebook"].__setitem__(3, "x")),
+                             "'scales.codebook' must be 256 numbers"),
+    "count true": (lambda t: _sog(t, _set("count", True)), "count is True"),
+    "version as text": (lambda t: _sog(t, _set("version", "2")), "SOG version '2' is not supported"),
+    "bands a list": (lambda t: _sog(t, _set("shN", {"bands": [1], "codebook": [0.0] * 256, "count": 1,
+                                                    "files": ["a.webp", "b.webp"]})), "'shN.bands' must be 1, 2 or 3"),
+    "files not names": (lambda t: _sog(t, _set("quats.files", [7])), "'quats.files' must be a list of 1 file names"),
+    "deeply nested": (lambda t: _sog(t, raw_meta=b"[" * 100000 + b"]" * 100000), "not valid JSON"),
+    "garbage texture": (lambda t: _sog(t, entries={"quats.webp": b"\x00garbage" * 100}),
+                        "SOG texture 'quats.webp' is unreadable"),
+    "a header claiming 16384 x 16384": (
+        lambda t: _sog(t, entries={"quats.webp": _webp_header_size(zipfile.ZipFile(SOG).read("quats.webp"),
+                                                                   16384, 16384)}), "too large to decode"),
+    "a header claiming 10000 x 9000": (
+        lambda t: _sog(t, entries={"sh0.webp": _webp_header_size(zipfile.ZipFile(SOG).read("sh0.webp"),
+                                                                 10000, 9000)}), "10000x9000 pixels"),
+    "an entry that deflates to 256 MB": (lambda t: _sog(t, entries={"scales.webp": bytes(256 << 20)}),
+                                         "scales.webp"),
+    "meta.json padded to 32 MB": (lambda t: _sog(t, raw_meta=json.dumps(json.loads(
+        zipfile.ZipFile(SOG).read("meta.json"))).encode() + b" " * (32 << 20)), "meta.json"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SOG_BAD))
+def test_hostile_sog(tmp_path, capsys, case):
+    make, match = SOG_BAD[case]
+    p = make(tmp_path)
+    tracemalloc.start()
+    t = time.perf_counter()
+    with pytest.raises(GaussDetError) as e:
+        read_gaussians(p)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    msg = str(e.value)
+    assert str(p) in msg and match in msg and "\n" not in msg, msg
+    assert peak < 64 * 2 ** 20 and time.perf_counter() - t < 15, (peak, msg)  # refused before the bomb
+    assert main(["info", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_encrypted_sog_entry(tmp_path):
+    p = _sog(tmp_path)
+    raw = bytearray(p.read_bytes())
+    # set the 'encrypted' flag of every entry, local and central headers alike
+    for sig, off in ((b"PK\x03\x04", 6), (b"PK\x01\x02", 8)):
+        i = raw.find(sig)
+        while i >= 0:
+            struct.pack_into("<H", raw, i + off, struct.unpack_from("<H", raw, i + off)[0] | 1)
+            i = raw.find(sig, i + 4)
+    p.write_bytes(bytes(raw))
+    with pytest.raises(GaussDetError, match="encrypted") as e:
+        read_gaussians(p)
+    assert str(p) in str(e.value)

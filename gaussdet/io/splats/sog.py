@@ -47,8 +47,16 @@ MAX_PALETTE = 65536
 # ---------------------------------------------------------------------------------------
 # reading
 # ---------------------------------------------------------------------------------------
+MAX_META_BYTES = 16 << 20  # a meta.json is a few KB; one of 16 MB is not a SOG's
+MAX_ENTRY_RATIO = 1032  # deflate expands a stored byte to at most this many
+MAX_SIDE = 16384
+
+
 def read(path: str | os.PathLike) -> GaussianModel:
-    """Gaussians from a ``.sog`` zip or an unbundled ``meta.json``."""
+    """Gaussians from a ``.sog`` zip or an unbundled ``meta.json``. Every size is bounded
+    before anything is decoded: a zip entry by what deflate can expand it to (and read no
+    further than it declares), meta.json to 16 MB, a texture's pixels by the Gaussian count
+    (its WebP header is read before its pixels)."""
     path = Path(path)
     if zipfile.is_zipfile(path):
         try:
@@ -57,54 +65,152 @@ def read(path: str | os.PathLike) -> GaussianModel:
                 if "meta.json" not in names:
                     raise GaussDetError("not a SOG file: the zip has no meta.json", path)
 
-                def load(name: str) -> bytes:
-                    if name not in names:
-                        raise GaussDetError(f"SOG texture '{name}' is missing from the zip", path)
-                    return z.read(names[name])
+                def load(name: str, limit: int | None = None) -> bytes:
+                    if not isinstance(name, str) or name not in names:
+                        raise GaussDetError(f"SOG texture {name!r} is missing from the zip", path)
+                    return _entry(path, z, names[name], limit)
 
-                return _decode(path, json.loads(load("meta.json")), load)
+                return _decode(path, _meta(path, load("meta.json", MAX_META_BYTES)), load)
         except (zipfile.BadZipFile, OSError, EOFError) as e:
             raise GaussDetError(f"damaged SOG zip ({type(e).__name__}: {e})", path) from None
-        except ValueError as e:
-            raise GaussDetError(f"SOG meta.json is not valid JSON ({e})", path) from None
     try:
-        meta = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
+        if path.stat().st_size > MAX_META_BYTES:
+            raise GaussDetError(f"not a SOG meta.json ({path.stat().st_size} bytes; a meta.json is a few KB)", path)
+        raw = path.read_bytes()
+    except OSError as e:
         raise GaussDetError(f"not a SOG meta.json ({type(e).__name__}: {e})", path) from None
 
-    def load_file(name: str) -> bytes:
-        f = path.parent / name
-        if not f.is_file():
-            raise GaussDetError(f"SOG texture '{name}' is missing next to meta.json", path)
+    def load_file(name: str, limit: int | None = None) -> bytes:
+        f = path.parent / name if isinstance(name, str) else None
+        if f is None or Path(name).name != name or not f.is_file():
+            raise GaussDetError(f"SOG texture {name!r} is missing next to meta.json", path)
+        if limit is not None and f.stat().st_size > limit:
+            raise GaussDetError(f"SOG texture '{name}' is {f.stat().st_size} bytes, more than its Gaussians need", path)
         return f.read_bytes()
 
-    return _decode(path, meta, load_file)
+    return _decode(path, _meta(path, raw), load_file)
+
+
+def _entry(path: Path, z: zipfile.ZipFile, name: str, limit: int | None) -> bytes:
+    """A zip entry's bytes, refused when it would expand past what deflate allows or past
+    ``limit``, and read no further than it declares."""
+    info = z.getinfo(name)
+    if info.flag_bits & 0x1:
+        raise GaussDetError(f"SOG zip entry '{name}' is encrypted", path)
+    if info.file_size > MAX_ENTRY_RATIO * max(info.compress_size, 1) + 1024 or (limit and info.file_size > limit):
+        raise GaussDetError(f"SOG zip entry '{name}' declares {info.file_size} bytes from {info.compress_size}: "
+                            f"not a SOG texture", path)
+    try:
+        with z.open(info) as f:
+            data = f.read(info.file_size + 1)
+    except RuntimeError as e:  # zipfile's word for a password or an unknown method
+        raise GaussDetError(f"SOG zip entry '{name}' cannot be read ({e})", path) from None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise GaussDetError(f"damaged SOG zip entry '{name}' ({type(e).__name__}: {e})", path) from None
+    if len(data) != info.file_size:
+        raise GaussDetError(f"SOG zip entry '{name}' holds {len(data)} bytes, its header says {info.file_size}", path)
+    return data
+
+
+def _meta(path: Path, raw: bytes):
+    try:
+        return json.loads(raw)
+    except (ValueError, RecursionError) as e:  # RecursionError: JSON nested thousands deep
+        raise GaussDetError(f"SOG meta.json is not valid JSON ({type(e).__name__})", path) from None
 
 
 def _decode(path: Path, meta, load) -> GaussianModel:
     if not isinstance(meta, dict) or "means" not in meta:
         raise GaussDetError("not a SOG meta.json (no 'means')", path)
     version = meta.get("version")
+    if version not in (None, 2):
+        raise GaussDetError(f"SOG version {version!r} is not supported (versions 1 and 2 are)", path)
     try:
         if version == 2:
+            _check_v2(path, meta)
             return _decode_v2(path, meta, load)
-        if version is None:
-            return _decode_v1(path, meta, load)
-    except (KeyError, TypeError, IndexError) as e:
+        return _decode_v1(path, meta, load)
+    except (KeyError, TypeError, IndexError, ValueError) as e:
         raise GaussDetError(f"SOG meta.json lacks or misstates {e}", path) from None
-    raise GaussDetError(f"SOG version {version} is not supported (versions 1 and 2 are)", path)
+
+
+def _check_v2(path: Path, meta: dict) -> None:
+    """The types version 2's meta.json must have, named where one is wrong."""
+    def bad(where: str, what: str):
+        raise GaussDetError(f"SOG meta.json '{where}' must be {what}, got {_short(_get(meta, where))}", path)
+
+    def numbers(where: str, k: int):
+        v = _get(meta, where)
+        if not (isinstance(v, list) and len(v) == k and all(_is_number(x) for x in v)):
+            bad(where, f"{k} numbers")
+
+    def files(where: str, k: int):
+        v = _get(meta, where)
+        if not (isinstance(v, list) and len(v) >= k and all(isinstance(x, str) for x in v)):
+            bad(where, f"a list of {k} file names")
+
+    for key in ("means", "quats", "scales", "sh0"):
+        if not isinstance(meta.get(key), dict):
+            bad(key, "an object")
+    numbers("means.mins", 3)
+    numbers("means.maxs", 3)
+    files("means.files", 2)
+    files("quats.files", 1)
+    files("scales.files", 1)
+    files("sh0.files", 1)
+    numbers("scales.codebook", 256)
+    numbers("sh0.codebook", 256)
+    if meta.get("shN"):
+        if not isinstance(meta["shN"], dict):
+            bad("shN", "an object")
+        b = meta["shN"].get("bands")
+        if not isinstance(b, int) or isinstance(b, bool) or b not in _SH_COEFFS:
+            bad("shN.bands", "1, 2 or 3")
+        numbers("shN.codebook", 256)
+        files("shN.files", 2)
+        c = meta["shN"].get("count")
+        if not isinstance(c, int) or isinstance(c, bool) or not 0 < c <= MAX_PALETTE:
+            bad("shN.count", f"an integer in 1..{MAX_PALETTE}")
+
+
+def _get(meta: dict, where: str):
+    v = meta
+    for k in where.split("."):
+        v = v.get(k) if isinstance(v, dict) else None
+    return v
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _short(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _image(path: Path, load, name: str, max_pixels: int) -> np.ndarray:
+    """[H, W, 4] uint8 of a lossless WebP entry, its size checked from its header first."""
+    try:
+        # a lossless WebP is never larger than its raw RGBA pixels (plus its headers)
+        with Image.open(io.BytesIO(load(name, 4 * max_pixels + 65536))) as im:
+            if im.format != "WEBP":
+                raise GaussDetError(f"SOG texture '{name}' is {im.format}, not WebP", path)
+            w, h = im.size
+            if w > MAX_SIDE or h > MAX_SIDE or w * h > max_pixels:
+                raise GaussDetError(f"SOG texture '{name}' is {w}x{h} pixels, more than {max_pixels} "
+                                    f"this file's Gaussians need", path)
+            return np.asarray(im.convert("RGBA"), np.uint8)
+    except Image.DecompressionBombError:  # Pillow's own bound, below which ours refuses first
+        raise GaussDetError(f"SOG texture '{name}' claims an image too large to decode", path) from None
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise GaussDetError(f"SOG texture '{name}' is unreadable ({type(e).__name__})", path) from None
 
 
 def _texture(path: Path, load, name: str, count: int) -> np.ndarray:
-    """[count, 4] uint8 RGBA of the first ``count`` pixels of a lossless WebP."""
-    try:
-        with Image.open(io.BytesIO(load(name))) as im:
-            if im.format != "WEBP":
-                raise GaussDetError(f"SOG texture '{name}' is {im.format}, not WebP", path)
-            rgba = np.asarray(im.convert("RGBA"), np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError) as e:
-        raise GaussDetError(f"SOG texture '{name}' is unreadable ({type(e).__name__}: {e})", path) from None
-    flat = rgba.reshape(-1, 4)
+    """[count, 4] uint8 RGBA of the first ``count`` pixels of a lossless WebP (a texture
+    holds a pixel a Gaussian, rows rounded up: more than twice that is not a SOG's)."""
+    flat = _image(path, load, name, 2 * count + 65536).reshape(-1, 4)
     if len(flat) < count:
         raise GaussDetError(f"SOG texture '{name}' has {len(flat)} pixels for {count} Gaussians", path)
     return flat[:count]
@@ -112,7 +218,7 @@ def _texture(path: Path, load, name: str, count: int) -> np.ndarray:
 
 def _count(path: Path, meta) -> int:
     n = meta["count"]
-    if not isinstance(n, int) or n <= 0:
+    if not isinstance(n, int) or isinstance(n, bool) or not 0 < n <= MAX_SIDE * MAX_SIDE:
         raise GaussDetError(f"SOG meta.json count is {n!r}; expected a positive integer", path)
     return n
 
@@ -148,8 +254,7 @@ def _decode_v2(path: Path, meta: dict, load) -> GaussianModel:
         code = _codebook(path, shn["codebook"], "shN")
         labels_px = _texture(path, load, shn["files"][1], n).astype(np.int64)
         labels = labels_px[:, 0] | (labels_px[:, 1] << 8)
-        with Image.open(io.BytesIO(load(shn["files"][0]))) as im:
-            cen = np.asarray(im.convert("RGBA"), np.uint8)
+        cen = _image(path, load, shn["files"][0], 64 * k * (MAX_PALETTE // 64))
         if cen.shape[1] != 64 * k:
             raise GaussDetError(f"SOG shN centroids are {cen.shape[1]} pixels wide; {bands} bands need {64 * k}", path)
         palette = cen.reshape(-1, k, 4)[:, :, :3]  # [rows * 64, K, RGB]
@@ -188,8 +293,7 @@ def _decode_v1(path: Path, meta: dict, load) -> GaussianModel:
     if shn:
         labels_px = _texture(path, load, shn["files"][1], n).astype(np.int64)
         labels = labels_px[:, 0] | (labels_px[:, 1] << 8)
-        with Image.open(io.BytesIO(load(shn["files"][0]))) as im:
-            cen = np.asarray(im.convert("RGBA"), np.uint8)
+        cen = _image(path, load, shn["files"][0], 15 * 64 * (MAX_PALETTE // 64))
         k = cen.shape[1] // 64
         if k not in _BAND_OF_COEFFS:
             raise GaussDetError(f"SOG shN centroids are {cen.shape[1]} pixels wide (192, 512 or 960 expected)", path)
