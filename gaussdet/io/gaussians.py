@@ -24,6 +24,10 @@ from gaussdet.errors import GaussDetError
 from gaussdet.utils.atomic import atomic_path
 
 SH_C0 = 0.28209479177387814
+# logit(1 - 1e-6): where opacity is 0 or 1 exactly (a format's end codes, or a converter's
+# +-inf logit) the logit is clamped here, as splat-transform does
+OPACITY_EPS = 1e-6
+MAX_OPACITY_LOGIT = float(np.log((1 - OPACITY_EPS) / OPACITY_EPS))
 # f_rest count -> SH degree (3 channels * ((d+1)^2 - 1) coefficients)
 _REST_TO_DEGREE = {0: 0, 9: 1, 24: 2, 45: 3}
 _CORE = ["x", "y", "z", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -143,6 +147,23 @@ class GaussianModel:
             extra={k: v[idx] for k, v in self.extra.items()},
         )
 
+    def checked(self, path, drop_invalid: bool = False, what: str = "Gaussians") -> "GaussianModel":
+        """This model as a loader hands it on: +-inf opacity logits (fully opaque or fully
+        transparent, as some converters write them) clamped to +-``MAX_OPACITY_LOGIT``;
+        any other NaN or Inf a one-line error naming ``path``, unless ``drop_invalid``
+        (then those Gaussians are dropped)."""
+        inf = np.isinf(self.opacity_logits)
+        if inf.any():
+            self.opacity_logits = np.where(inf, np.sign(self.opacity_logits) * MAX_OPACITY_LOGIT,
+                                           self.opacity_logits).astype(self.opacity_logits.dtype)
+        bad = self.invalid_mask()
+        if not bad.any():
+            return self
+        if not drop_invalid:
+            raise GaussDetError(f"{int(bad.sum())} of {len(self)} {what} have NaN or Inf values (use --drop-invalid "
+                                f"to drop them)", path)
+        return self.subset(~bad)
+
     def invalid_mask(self) -> np.ndarray:
         """[N] bool, True where any stored value is NaN or Inf."""
         bad = ~np.isfinite(self.means).all(1)
@@ -220,14 +241,7 @@ def read_ply(path: str | os.PathLike, drop_invalid: bool = False) -> GaussianMod
         normals=normals,
         extra=extra,
     )
-    bad = model.invalid_mask()
-    if bad.any():
-        if not drop_invalid:
-            raise GaussDetError(
-                f"{int(bad.sum())} of {n} Gaussians have NaN or Inf values (use --drop-invalid to drop them)", path
-            )
-        model = model.subset(~bad)
-    return model
+    return model.checked(path, drop_invalid)
 
 
 def _check_ply_size(path: Path, ply) -> None:

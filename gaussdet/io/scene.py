@@ -201,11 +201,7 @@ def load_scene(
         gaussians = trainers.read_gsplat_checkpoint(ply_path)
         if gsplat_normalize is None:
             gsplat_normalize = True
-        bad = gaussians.invalid_mask()
-        if bad.any():
-            if not drop_invalid:
-                raise GaussDetError(f"{int(bad.sum())} Gaussians have NaN or Inf values (use --drop-invalid)", ply_path)
-            gaussians = gaussians.subset(~bad)
+        gaussians = gaussians.checked(ply_path, drop_invalid)
     else:
         fmt = detect_format(ply_path)
         gaussians = read_gaussians(ply_path, drop_invalid=drop_invalid, format=fmt)

@@ -3,7 +3,7 @@ import pytest
 from plyfile import PlyData, PlyElement
 
 from gaussdet.errors import GaussDetError
-from gaussdet.io.gaussians import SH_C0, GaussianModel, read_ply, write_ply
+from gaussdet.io.gaussians import MAX_OPACITY_LOGIT, SH_C0, GaussianModel, read_ply, write_ply
 from tests.helpers import blob_model
 
 
@@ -90,8 +90,12 @@ def test_bad_ply_inputs_name_file_and_problem(tmp_path):
 def test_nan_gaussians_reported_and_dropped_on_request(tmp_path):
     m = blob_model(20)
     m.means[3, 0] = np.nan
-    m.opacity_logits[7] = np.inf
+    m.log_scales[5, 1] = -np.inf
+    m.opacity_logits[7] = np.inf  # fully opaque, as some converters write it: clamped, kept (#42)
+    m.opacity_logits[9] = -np.inf  # fully transparent: the same
     write_ply(tmp_path / "n.ply", m)
     with pytest.raises(GaussDetError, match="2 of 20 Gaussians have NaN or Inf"):
         read_ply(tmp_path / "n.ply")
-    assert len(read_ply(tmp_path / "n.ply", drop_invalid=True)) == 18
+    kept = read_ply(tmp_path / "n.ply", drop_invalid=True)
+    assert len(kept) == 18
+    np.testing.assert_allclose(kept.opacity_logits[[5, 7]], [MAX_OPACITY_LOGIT, -MAX_OPACITY_LOGIT], rtol=1e-6)

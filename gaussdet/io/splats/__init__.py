@@ -107,22 +107,16 @@ def read_gaussians(path: str | os.PathLike, drop_invalid: bool = False, format: 
     """Read Gaussians from any supported splat file (see the module table); ``format``:
     what :func:`detect_format` already said of it (detected here when None).
 
-    Rows with NaN/Inf are an error unless ``drop_invalid`` (then they are dropped), as
-    for a PLY. Every problem is one :class:`GaussDetError` naming the file."""
+    +-inf opacity logits are clamped; other NaN/Inf values are an error unless
+    ``drop_invalid`` (then those rows are dropped), as for a PLY
+    (:meth:`GaussianModel.checked`). Every problem is one :class:`GaussDetError` naming the file."""
     path = Path(path)
     fmt = format or detect_format(path)
     if fmt == "ply":
         return read_ply(path, drop_invalid=drop_invalid)
     reader = {"compressed-ply": compressed_ply.read, "sog": sog.read, "spz": spz.read,
               "splat": splat.read, "ksplat": ksplat.read}[fmt]
-    model = reader(path)
-    bad = model.invalid_mask()
-    if bad.any():
-        if not drop_invalid:
-            raise GaussDetError(f"{int(bad.sum())} of {len(model)} Gaussians have NaN or Inf values "
-                                "(use --drop-invalid to drop them)", path)
-        model = model.subset(~bad)
-    return model
+    return reader(path).checked(path, drop_invalid)
 
 
 def format_for_path(path: str | os.PathLike) -> str:

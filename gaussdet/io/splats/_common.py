@@ -9,11 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from gaussdet.errors import GaussDetError
-from gaussdet.io.gaussians import GaussianModel
+from gaussdet.io.gaussians import OPACITY_EPS, GaussianModel
 
-# logit(1 - 1e-6): where a format stores opacity 0 or 1 exactly, the logit would be
-# infinite; splat-transform clamps to [1e-6, 1 - 1e-6] and so do we.
-OPACITY_EPS = 1e-6
 
 
 def read_bytes(path: str | os.PathLike) -> bytes:

@@ -19,14 +19,13 @@ import gsply
 import numpy as np
 
 from gaussdet.errors import GaussDetError
-from gaussdet.io.gaussians import GaussianModel
-from gaussdet.io.splats._common import OPACITY_EPS, model, unit_quats
+from gaussdet.io.gaussians import MAX_OPACITY_LOGIT, GaussianModel
+from gaussdet.io.splats._common import model, unit_quats
 from gaussdet.utils.atomic import atomic_path
 
 _SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
           "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 _PACKED = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
-_MAX_LOGIT = math.log((1 - OPACITY_EPS) / OPACITY_EPS)
 
 
 def read(path: str | os.PathLike) -> GaussianModel:
@@ -44,7 +43,7 @@ def read(path: str | os.PathLike) -> GaussianModel:
     if shn is not None:
         sh = np.concatenate([sh, shn], axis=1)
     # an A byte of 255 (or 0) is an infinite logit; clamp as splat-transform's engine does
-    op = np.clip(np.asarray(d.opacities, np.float64), -_MAX_LOGIT, _MAX_LOGIT)
+    op = np.clip(np.asarray(d.opacities, np.float64), -MAX_OPACITY_LOGIT, MAX_OPACITY_LOGIT)
     return model(d.means, d.scales, d.quats, op, sh)
 
 

@@ -26,15 +26,14 @@ import gsply
 import numpy as np
 
 from gaussdet.errors import GaussDetError
-from gaussdet.io.gaussians import GaussianModel
-from gaussdet.io.splats._common import OPACITY_EPS, model, unit_quats
+from gaussdet.io.gaussians import MAX_OPACITY_LOGIT, GaussianModel
+from gaussdet.io.splats._common import model, unit_quats
 from gaussdet.utils.atomic import atomic_path
 
 MAGIC = 0x5053474E  # "NGSP"
 VERSIONS = (1, 2, 3, 4)
 WRITE_VERSION = 3  # gzip: read by every SPZ reader (Niantic's, splat-transform, the PlayCanvas engine)
 FRACTIONAL_BITS = 12  # positions within +-2048 at 1/4096 steps, as Niantic's writer
-_MAX_LOGIT = math.log((1 - OPACITY_EPS) / OPACITY_EPS)
 
 
 def version(path: str | os.PathLike) -> int:
@@ -111,7 +110,7 @@ def read(path: str | os.PathLike) -> GaussianModel:
         if shn.shape[1] not in (3, 8, 15):
             raise GaussDetError(f"SPZ SH degree {int(math.isqrt(shn.shape[1] + 1)) - 1} is not supported (0-3)", path)
         sh = np.concatenate([sh, shn], axis=1)
-    op = np.clip(np.asarray(d.opacities, np.float64), -_MAX_LOGIT, _MAX_LOGIT)
+    op = np.clip(np.asarray(d.opacities, np.float64), -MAX_OPACITY_LOGIT, MAX_OPACITY_LOGIT)
     return model(d.means, d.scales, d.quats, op, sh)
 
 
