@@ -200,3 +200,39 @@ def test_encrypted_sog_entry(tmp_path):
     with pytest.raises(GaussDetError, match="encrypted") as e:
         read_gaussians(p)
     assert str(p) in str(e.value)
+
+
+# -- .ksplat ------------------------------------------------------------------------------------------
+KSPLAT = SPLATS / "garden.l1.ksplat"  # 1 section of 1500 splats in 6 buckets of 256 (5 full, 1 partial)
+
+
+def _ksplat(tmp, **fields):
+    """garden.l1.ksplat with header fields set: main (max_sections) or its one section's."""
+    raw = bytearray(KSPLAT.read_bytes())
+    at = {"max_sections": (4, "<I"), "count": (4096, "<I"), "bucket_size": (4096 + 8, "<I"),
+          "bucket_count": (4096 + 12, "<I"), "storage": (4096 + 20, "<H"), "full": (4096 + 32, "<I")}
+    for k, v in fields.items():
+        off, fmt = at[k]
+        struct.pack_into(fmt, raw, off, v)
+    p = tmp / "x.ksplat"
+    p.write_bytes(bytes(raw))
+    return p
+
+
+@pytest.mark.parametrize("fields, match", [
+    ({"max_sections": 0}, "sections hold no splats"),
+    ({"count": 0}, "sections hold no splats"),
+    ({"count": 2000}, "2000 splats in room for 1500"),
+    ({"bucket_count": 0}, "no bucket"),
+    ({"bucket_size": 0}, "full buckets of size 0"),
+    ({"storage": 0}, "buckets of 0 bytes"),
+    ({"full": 9}, "9 full and 1 partial buckets of 6"),
+])
+def test_hostile_ksplat(tmp_path, capsys, fields, match):
+    p = _ksplat(tmp_path, **fields)
+    with pytest.raises(GaussDetError, match=match) as e:
+        read_gaussians(p)
+    assert str(p) in str(e.value) and "\n" not in str(e.value)
+    assert main(["info", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err

@@ -54,13 +54,16 @@ def read(path: str | os.PathLike) -> GaussianModel:
     k_out = _SH_COUNT[degree]
     parts = []
     offset = MAIN_HEADER + max_sections * SECTION_HEADER
-    for h in heads:
+    for i, h in enumerate(heads):
         end = offset + h["storage"] + h["record"] * h["max_count"]
         if end > len(raw):
             raise GaussDetError(f"truncated .ksplat file: a section ends at byte {end} of {len(raw)}", path)
         if h["count"]:
-            parts.append(_decode_section(raw, offset, h, level, (sh_min, sh_max), k_out))
+            _check_section(path, i, h, level)
+            parts.append(_decode_section(raw, offset, h, level, (sh_min, sh_max), k_out, path))
         offset = end
+    if not parts:
+        raise GaussDetError(f".ksplat file's {max_sections} sections hold no splats (its header says {n_total})", path)
     cat = [np.concatenate(p) for p in zip(*parts)]
     if len(cat[0]) != n_total:
         raise GaussDetError(f".ksplat header says {n_total} splats, its sections hold {len(cat[0])}", path)
@@ -81,10 +84,34 @@ def _section(raw: bytes, at: int, level: int) -> dict:
     k = _SH_COUNT.get(degree, 0)
     return {"count": count, "max_count": max_count, "bucket_size": bucket_size, "bucket_count": bucket_count,
             "block": block, "qrange": qrange, "full": full, "partial": partial, "degree": degree,
-            "storage": storage * bucket_count + 4 * partial, "record": c + s + r + col + k * shb, "k": k}
+            "storage": storage * bucket_count + 4 * partial, "bucket_storage": storage,
+            "record": c + s + r + col + k * shb, "k": k}
 
 
-def _decode_section(raw: bytes, at: int, h: dict, level: int, sh_range: tuple[float, float], k_out: int):
+def _check_section(path, i: int, h: dict, level: int) -> None:
+    """What a section's records need, named: room for them, and (levels 1-2, positions
+    relative to bucket centres) buckets with their centres stored."""
+    def bad(what: str):
+        raise GaussDetError(f".ksplat section {i}: {what}", path)
+
+    if h["count"] > h["max_count"]:
+        bad(f"{h['count']} splats in room for {h['max_count']}")
+    if level == 0:
+        return
+    if h["bucket_count"] < 1:
+        bad(f"{h['count']} splats and no bucket (compression level {level} stores positions by bucket)")
+    if h["full"] and h["bucket_size"] < 1:
+        bad(f"{h['full']} full buckets of size 0")
+    if h["bucket_storage"] < 12:
+        bad(f"buckets of {h['bucket_storage']} bytes (a bucket's centre takes 12)")
+    if h["full"] + h["partial"] > h["bucket_count"]:
+        bad(f"{h['full']} full and {h['partial']} partial buckets of {h['bucket_count']}")
+    if h["full"] * h["bucket_size"] < h["count"] and not h["partial"]:
+        bad(f"{h['count']} splats in {h['full']} buckets of {h['bucket_size']}")
+
+
+def _decode_section(raw: bytes, at: int, h: dict, level: int, sh_range: tuple[float, float], k_out: int,
+                    path=None):
     n, k = h["count"], h["k"]
     c, s, r, col, shb = _LEVELS[level]
     partial_sizes = np.frombuffer(raw, "<u4", h["partial"], at).astype(np.int64)
@@ -106,8 +133,8 @@ def _decode_section(raw: bytes, at: int, h: dict, level: int, sh_range: tuple[fl
         if n > full_n:
             bounds = full_n + np.cumsum(partial_sizes)
             bucket[full_n:] = h["full"] + np.searchsorted(bounds, idx[full_n:], side="right")
-        if len(centres) and bucket.max() >= len(centres):
-            raise GaussDetError(".ksplat records refer to a bucket past the section's bucket centres")
+        if bucket.max() >= len(centres):
+            raise GaussDetError(".ksplat records refer to a bucket past the section's bucket centres", path)
         step = h["block"] / 2.0 / h["qrange"]
         means = (field(0, 6, "<u2", 3) - h["qrange"]) * step + centres[bucket]
     scales = field(c, s, fdt, 3)
