@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from gaussdet.io.scene import Scene
-from gaussdet.io.splats import FORMATS
+from gaussdet.io.splats import FORMATS, spz
+
+
+def _keeps(scene: Scene) -> str | None:
+    """What the scene's splat file keeps, in words (an SPZ's by its version)."""
+    fmt = scene.meta.get("gaussians_format")
+    if fmt == "spz" and scene.ply_path is not None:
+        return spz.describe(spz.version(scene.ply_path))
+    return FORMATS[fmt].keeps if fmt in FORMATS else None
 
 
 def scene_info(scene: Scene) -> dict:
@@ -24,8 +32,7 @@ def scene_info(scene: Scene) -> dict:
         "path": str(scene.root) if scene.root else None,
         "ply": str(scene.ply_path) if scene.ply_path else None,
         "format": scene.meta.get("gaussians_format"),
-        "format_keeps": FORMATS[scene.meta["gaussians_format"]].keeps
-        if scene.meta.get("gaussians_format") in FORMATS else None,
+        "format_keeps": _keeps(scene),
         "num_gaussians": len(g),
         "sh_degree": g.sh_degree,
         "has_normals": g.normals is not None,

@@ -52,7 +52,8 @@ FORMATS: dict[str, SplatFormat] = {f.name: f for f in (
                 "SH 1-3 bands through a palette of SH vectors", "own (Pillow for WebP)", True),
     SplatFormat("spz", ".spz",
                 "position 24-bit fixed point (12 fractional bits), log-scale, opacity and colour 8 "
-                "bits, rotation 32-bit smallest three (v3-4), SH 8 bits, SH degree 0-3", "gsply", True),
+                "bits, rotation 24-bit (v2, the version written: w >= 0 implied) or 32-bit smallest three "
+                "(v3-4), SH 8 bits, SH degree 0-3", "gsply; version 2 written by our encoder", True),
     SplatFormat("splat", ".splat",
                 "float32 position and linear scale, 8-bit RGBA and rotation, no SH (degree 0)",
                 "own", False),

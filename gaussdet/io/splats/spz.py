@@ -32,7 +32,12 @@ from gaussdet.utils.atomic import atomic_path
 
 MAGIC = 0x5053474E  # "NGSP"
 VERSIONS = (1, 2, 3, 4)
-WRITE_VERSION = 3  # gzip: read by every SPZ reader (Niantic's, splat-transform, the PlayCanvas engine)
+# Version 2 is what every common reader takes: Niantic's, splat-transform, the PlayCanvas
+# engine, spz-js 1.2.5 and GaussianSplats3D 0.4.7 (the last two refuse 3 and 4) and
+# @spz-loader/core; version 3 (32-bit rotations) on request, for readers that take it.
+WRITE_VERSION = 2
+WRITE_VERSIONS = (2, 3)
+COLOR_SCALE = 0.15
 FRACTIONAL_BITS = 12  # positions within +-2048 at 1/4096 steps, as Niantic's writer
 
 
@@ -53,6 +58,18 @@ def version(path: str | os.PathLike) -> int:
     if v not in VERSIONS:
         raise GaussDetError(f"unknown SPZ version {v} (versions {VERSIONS[0]}-{VERSIONS[-1]} are known)", path)
     return v
+
+
+_ROTATION = {1: "24-bit (x, y, z 8 bits each, w >= 0 implied)", 2: "24-bit (x, y, z 8 bits each, w >= 0 implied)",
+             3: "32-bit smallest three", 4: "32-bit smallest three"}
+
+
+def describe(v: int) -> str:
+    """What an SPZ file of version ``v`` keeps, in words (``gaussdet info``)."""
+    pos = "float16" if v == 1 else "24-bit fixed point (12 fractional bits)"
+    box = "one gzip stream" if v < 4 else "ZSTD streams per attribute"
+    return (f"version {v}, {box}: position {pos}, log-scale, opacity and colour 8 bits, rotation {_ROTATION[v]}, "
+            f"SH 8 bits, SH degree 0-3")
 
 
 GZIP_MAX_RATIO = 1032  # deflate's limit: one stored byte expands to at most this many
@@ -114,12 +131,19 @@ def read(path: str | os.PathLike) -> GaussianModel:
     return model(d.means, d.scales, d.quats, op, sh)
 
 
-def write(path: str | os.PathLike, g: GaussianModel) -> None:
-    """Write SPZ version 3 (gsply's encoder), atomically. Positions beyond +-2048 (the
-    24-bit fixed point at 12 fractional bits) are refused rather than wrapped."""
+def write(path: str | os.PathLike, g: GaussianModel, version: int = WRITE_VERSION) -> None:
+    """Write SPZ ``version`` 2 (our encoder: 24-bit rotations, w >= 0 implied) or 3
+    (gsply's: 32-bit smallest three), atomically. Positions beyond +-2048 (the 24-bit fixed
+    point at 12 fractional bits) are refused rather than wrapped."""
+    if version not in WRITE_VERSIONS:
+        raise GaussDetError(f"SPZ version {version} is not written (versions {WRITE_VERSIONS})", path)
     far = float(np.abs(g.means).max())
     if far >= 2 ** (23 - FRACTIONAL_BITS):
         raise GaussDetError(f"SPZ stores positions within +-{2 ** (23 - FRACTIONAL_BITS)}; these reach {far:.1f}", path)
+    if version == 2:
+        with atomic_path(path, suffix=".spz") as tmp:
+            tmp.write_bytes(gzip.compress(encode_v2(g), compresslevel=6, mtime=0))
+        return
     q, _ = unit_quats(g.quats_raw)
     n = len(g)
     shn = g.sh[:, 1:].astype(np.float32) if g.sh.shape[1] > 1 else np.zeros((n, 0, 3), np.float32)
@@ -129,4 +153,27 @@ def write(path: str | os.PathLike, g: GaussianModel) -> None:
                                     np.ascontiguousarray(g.opacity_logits, np.float32),
                                     np.ascontiguousarray(g.sh[:, 0], np.float32), shn, format="ply")
     with atomic_path(path, suffix=".spz") as tmp:
-        gsply.write_spz(tmp, data, version=WRITE_VERSION, fractional_bits=FRACTIONAL_BITS)
+        gsply.write_spz(tmp, data, version=3, fractional_bits=FRACTIONAL_BITS)
+
+
+def encode_v2(g: GaussianModel) -> bytes:
+    """The uncompressed SPZ version 2 stream of ``g``: the 16-byte header, then positions
+    (24-bit fixed point), alphas, colours, log-scales, rotations (x, y, z of the unit
+    quaternion with w >= 0, 8 bits each) and SH (8 bits, coefficient-major), attribute by
+    attribute."""
+    n, k = len(g), g.sh.shape[1] - 1
+    degree = {0: 0, 3: 1, 8: 2, 15: 3}[k]
+    u8 = lambda x: np.clip(np.round(x), 0, 255).astype(np.uint8)  # noqa: E731
+    fixed = np.round(np.asarray(g.means, np.float64) * (1 << FRACTIONAL_BITS)).astype(np.int64) & 0xFFFFFF
+    pos = np.stack([fixed & 0xFF, (fixed >> 8) & 0xFF, (fixed >> 16) & 0xFF], -1).astype(np.uint8)
+    alpha = u8(1.0 / (1.0 + np.exp(-np.asarray(g.opacity_logits, np.float64))) * 255.0)
+    colour = u8(np.asarray(g.sh[:, 0], np.float64) * (COLOR_SCALE * 255.0) + 127.5)
+    scale = u8((np.asarray(g.log_scales, np.float64) + 10.0) * 16.0)
+    q = np.asarray(g.quats_raw, np.float64)
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(norm > 0, q / np.where(norm > 0, norm, 1.0), np.array([1.0, 0, 0, 0]))
+    q = np.where(q[:, :1] < 0, -q, q)  # w >= 0: the reader derives it
+    rot = u8(q[:, 1:] * 127.5 + 127.5)
+    sh = u8(np.asarray(g.sh[:, 1:], np.float64).reshape(n, -1) * 128.0 + 128.0)
+    header = struct.pack("<IIIBBBB", MAGIC, 2, n, degree, FRACTIONAL_BITS, 0, 0)
+    return header + b"".join(a.tobytes() for a in (pos, alpha, colour, scale, rot, sh))
