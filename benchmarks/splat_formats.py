@@ -4,6 +4,12 @@ degree 3, each written by GaussDet's writers (``.splat`` and ``.ksplat``, which 
 only reads, by this script's encoders) and read back with ``read_gaussians``.
 
     python benchmarks/splat_formats.py [--n 1000000] [--repeat 3] > benchmarks/results/splat_formats.json
+    python benchmarks/splat_formats.py --part roundtrip > benchmarks/results/splat_roundtrip.json
+
+``--part roundtrip`` (#42): how much a compressed-PLY round trip costs in rendered PSNR, for
+GaussDet's writer as it writes (Morton order), the same writer on the input order, and
+splat-transform's own writer (run here when $GAUSSDET_SPLAT_TRANSFORM or splat-transform
+on PATH is there, else absent), each rendered at 8 orbit views against the source's renders.
 
 ``load_s``: best of ``--repeat`` reads in this process after a first one (``first_load_s``:
 the first read in the process, which includes loading gsply's compiled kernels).
@@ -115,12 +121,70 @@ def bench(name: str, g: GaussianModel, folder: Path, repeat: int) -> dict:
     return out
 
 
+def _orbit(g: GaussianModel, n: int = 8, W: int = 320, H: int = 240):
+    from gaussdet.io.cameras import Camera, intrinsics, look_at
+
+    c = np.median(g.means, 0)
+    r = np.quantile(np.linalg.norm(g.means - c, axis=1), 0.9)
+    return [Camera(f"v{i}", look_at(c + 2.2 * r * np.array([np.cos(a), np.sin(a), 0.5]), c),
+                   intrinsics(W / 1.2, W / 1.2, W / 2, H / 2), W, H)
+            for i, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False))]
+
+
+def roundtrip(name: str, path: Path, folder: Path) -> dict:
+    """Mean rendered PSNR (dB) of each compressed-PLY writer's round trip of ``path``."""
+    import shutil
+    import subprocess
+
+    from gaussdet.io.splats import compressed_ply
+    from gaussdet.render.view import render_view
+
+    g = read_gaussians(path)
+    cams = _orbit(g)
+    ref = [render_view(g, c).colors.numpy() for c in cams]
+
+    def psnr(m: GaussianModel) -> float:
+        vals = [10 * np.log10(1 / max(float(np.mean((np.clip(render_view(m, c).colors.numpy(), 0, 1)
+                                                      - np.clip(r, 0, 1)) ** 2)), 1e-12)) for c, r in zip(cams, ref)]
+        return round(float(np.mean(vals)), 2)
+
+    out = {"gaussians": len(g), "views": len(cams), "psnr_db": {}}
+    ours = folder / f"{name}.compressed.ply"
+    write_gaussians(ours, g, "compressed-ply")
+    out["psnr_db"]["gaussdet (Morton order)"] = psnr(read_gaussians(ours))
+    morton, compressed_ply.morton_order = compressed_ply.morton_order, lambda m: np.arange(len(m))
+    try:
+        write_gaussians(ours, g, "compressed-ply")
+    finally:
+        compressed_ply.morton_order = morton
+    out["psnr_db"]["gaussdet, input order"] = psnr(read_gaussians(ours))
+    tool = os.environ.get("GAUSSDET_SPLAT_TRANSFORM") or shutil.which("splat-transform")
+    if tool and shutil.which("node"):
+        theirs = folder / f"{name}.st.compressed.ply"
+        src = folder / f"{name}.ply"
+        write_gaussians(src, g, "ply")
+        subprocess.run([tool, "-w", str(src), str(theirs)], check=True, capture_output=True, timeout=300)
+        out["psnr_db"]["splat-transform 3.7.0"] = psnr(read_gaussians(theirs))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--part", default="load", choices=["load", "roundtrip"])
     args = ap.parse_args()
     res = {"benchmark": "splat_formats", "machine_cores": os.cpu_count(), "python": sys.version.split()[0]}
+    if args.part == "roundtrip":
+        res["part"] = "roundtrip"
+        with tempfile.TemporaryDirectory() as d:
+            for name, p in (("donut", ROOT / "tests" / "data" / "donut_3dgs" / "fused.ply"),
+                            ("garden_sub", ROOT / "tests" / "data" / "splats" / "garden_sub.ply")):
+                if p.is_file():
+                    res[name] = roundtrip(name, p, Path(d))
+        json.dump(res, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return
     with tempfile.TemporaryDirectory() as d:
         res["donut"] = bench("donut", read_ply(ROOT / "tests" / "data" / "donut_3dgs" / "fused.ply"), Path(d),
                              args.repeat)

@@ -24,6 +24,7 @@ from gaussdet.io.cameras import Camera, intrinsics, look_at, write_inria_cameras
 from gaussdet.io.gaussians import read_ply
 from gaussdet.io.scene import open_scene
 from gaussdet.io.splats import WRITE_FORMATS, detect_format, read_gaussians, write_gaussians
+from gaussdet.io.splats.compressed_ply import morton_order
 from gaussdet.render.view import render_view
 
 SPLATS = Path(__file__).resolve().parents[1] / "data" / "splats"
@@ -117,6 +118,8 @@ def test_written_files_read_back_within_the_formats_quantisation(tmp_path, fmt, 
     p = write_gaussians(tmp_path / f"seg{ext}", g)
     assert detect_format(p) == fmt
     h = read_gaussians(p)
+    if fmt == "compressed-ply":  # written in Morton order (#42): compare Gaussian by Gaussian in that order
+        g = g.subset(morton_order(g.means))
     assert len(h) == len(g) and h.sh_degree == g.sh_degree
     span = np.ptp(g.means, 0).max()
     # position: compressed PLY 11-10-11 bits within a 256-chunk; SPZ 1/4096; SOG 16 bits (log-encoded)
@@ -127,6 +130,24 @@ def test_written_files_read_back_within_the_formats_quantisation(tmp_path, fmt, 
     assert np.median(np.abs(rgb(h) - rgb(g))) <= (0 if fmt == "ply" else 2 / 255)
     dot = np.abs((h.quats.astype(np.float64) * g.quats).sum(1))
     assert np.median(dot) > 1 - 1e-3
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(10 * np.log10(1.0 / max(np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2), 1e-12)))
+
+
+@pytest.mark.parametrize("src, theirs", [("donut_sub.ply", "donut.compressed.ply"),
+                                         ("garden_sub.ply", "garden.compressed.ply")])
+def test_compressed_ply_round_trip_as_good_as_splat_transforms_writer(tmp_path, src, theirs):
+    """Our compressed PLY renders within 0.5 dB PSNR of splat-transform's own writer's
+    (the fixture it wrote from the same source), at the same cameras (#42)."""
+    g = read_ply(SPLATS / src)
+    ours = read_gaussians(write_gaussians(tmp_path / "ours.compressed.ply", g))
+    st = read_gaussians(SPLATS / theirs)
+    cams = orbit(g, n=4, W=160, H=120)
+    psnr = {name: np.mean([_psnr(render_view(m, c).colors.numpy(), render_view(g, c).colors.numpy()) for c in cams])
+            for name, m in (("ours", ours), ("splat-transform", st))}
+    assert psnr["ours"] >= psnr["splat-transform"] - 0.5, psnr
 
 
 def test_sog_writes_are_deterministic(tmp_path):

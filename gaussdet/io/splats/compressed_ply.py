@@ -125,7 +125,10 @@ def _header(path: Path) -> tuple[int, list[tuple[str, int, list[tuple[str, str]]
 
 
 def write(path: str | os.PathLike, g: GaussianModel) -> None:
-    """Write the PlayCanvas compressed PLY (gsply's encoder), atomically."""
+    """Write the PlayCanvas compressed PLY (gsply's encoder), atomically. The Gaussians
+    are put in Morton order first, as PlayCanvas's writer does: each chunk of 256 then
+    holds neighbours, and its ranges (which every value is quantised within) are tight."""
+    g = g.subset(morton_order(g.means))
     q, _ = unit_quats(g.quats_raw)
     shn = g.sh[:, 1:].astype(np.float32) if g.sh.shape[1] > 1 else None
     data = gsply.compress_to_bytes(np.ascontiguousarray(g.means, np.float32),
@@ -135,3 +138,48 @@ def write(path: str | os.PathLike, g: GaussianModel) -> None:
                                    np.ascontiguousarray(g.sh[:, 0], np.float32), shn)
     with atomic_path(path, suffix=".compressed.ply") as tmp:
         tmp.write_bytes(data)
+
+
+MORTON_BITS = 10  # per axis: a 30-bit code
+REFINE_ABOVE = 256  # a run of more Gaussians with one code (a chunk's worth) is ordered again within its own extent
+
+
+def morton_order(means: np.ndarray) -> np.ndarray:
+    """[N] permutation of ``means`` [N, 3] into Z-order: positions quantised to 10 bits an
+    axis over their extent, codes sorted stably; a run of more than 256 sharing a code is
+    ordered the same way within its own extent (dense clusters get finer cells)."""
+    means = np.asarray(means, np.float64)
+    order = np.arange(len(means))
+    _morton_sort(means, order)
+    return order
+
+
+def _morton_sort(means: np.ndarray, idx: np.ndarray) -> None:
+    """Sort ``idx`` (a view, in place) by the Morton code of ``means[idx]``."""
+    p = means[idx]
+    lo, hi = p.min(0), p.max(0)
+    span = hi - lo
+    if not np.isfinite(span).all() or not span.any():
+        return  # one position (or no finite extent): nothing to order
+    cells = 1 << MORTON_BITS
+    q = np.floor((p - lo) * np.where(span > 0, cells / np.where(span > 0, span, 1), 0))
+    q = np.clip(q, 0, cells - 1).astype(np.uint64)
+    code = _spread(q[:, 0]) | (_spread(q[:, 1]) << np.uint64(1)) | (_spread(q[:, 2]) << np.uint64(2))
+    k = np.argsort(code, kind="stable")
+    idx[:] = idx[k]
+    code = code[k]
+    starts = np.flatnonzero(np.r_[True, code[1:] != code[:-1]])
+    ends = np.r_[starts[1:], len(code)]
+    for a, b in zip(starts, ends):
+        if b - a > REFINE_ABOVE:
+            _morton_sort(means, idx[a:b])
+
+
+def _spread(v: np.ndarray) -> np.ndarray:
+    """10-bit integers [N] with two zero bits inserted after each bit."""
+    v = v & np.uint64(0x3FF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0xFF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x0300F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x030C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x09249249)
+    return v
