@@ -34,8 +34,17 @@ def build_parser() -> Parser:
     return ap
 
 
+def _joined_values(argv: list[str]) -> list[str]:
+    """``--up -y`` as ``--up=-y``: argparse takes a value that starts with '-' for an option."""
+    out = list(argv)
+    for i in range(len(out) - 1):
+        if out[i] == "--up" and out[i + 1] in UP_CHOICES:
+            out[i: i + 2] = [f"--up={out[i + 1]}", ""]
+    return [a for a in out if a != ""]
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_joined_values(sys.argv[1:] if argv is None else argv))
     from gaussdet.utils.log import cli_handler
 
     cli_handler()  # the package's messages on stdout, warnings prefixed, as the CLI has always shown them

@@ -120,9 +120,10 @@ def cmd_views(args) -> int:
     kept = ", ".join(f"{n} {f}" for f, n in gv.selection.generated["kept_families"].items())
     print(f"wrote {len(gv.cameras)} views ({kept}) of {len(gv.selection.candidates)} candidates -> {args.out} "
           f"(cameras.json, images/, views.json)")
-    print(f"  up {fr['up']} ({fr['up_rule']}); opaque Gaussians seen in >= 1 / >= 3 views: "
-          f"{cov['chosen_seen_ge1']:.1%} / {cov['chosen_seen_ge3']:.1%} (all candidates: "
-          f"{cov['candidates_seen_ge1']:.1%} / {cov['candidates_seen_ge3']:.1%})")
+    print(f"  up {fr['up']} ({fr['up_rule']}); of the {cov['seen_by_candidates']} opaque Gaussians the candidates "
+          f"see (of {cov['opaque_gaussians']}), the views see {cov['chosen_seen_ge1']:.1%} in >= 1 and "
+          f"{cov['chosen_seen_ge3']:.1%} in >= 3 (all candidates: {cov['candidates_seen_ge1']:.1%} / "
+          f"{cov['candidates_seen_ge3']:.1%})")
     ply = f" --ply {args.scene}" if Path(args.scene).is_file() else ""
     print(f"next: gaussdet run {args.out}{ply} --out OUT --labels ...")
     return 0

@@ -49,7 +49,8 @@ from gaussdet.errors import GaussDetError
 from gaussdet.io.cameras import Camera, intrinsics, look_at, write_inria_cameras
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.render.view import SceneTensors, render_view, scene_tensors, to_uint8
-from gaussdet.utils.atomic import save_png, write_json, write_text
+from gaussdet.utils.atomic import save_png, write_text
+from gaussdet.utils.log import logger
 from gaussdet.utils.params import Integer, OneOf, Pair, Real, validate
 from gaussdet.views.choose import ViewSelection, ViewsConfig, choose_views
 
@@ -68,6 +69,7 @@ FLAT = 4.0
 INSIDE_POINTS = 6  # free points the inside-out views look out from
 INSIDE_DIRECTIONS = ((0.0, 8), (-30.0, 4))  # (elevation, azimuths) from each
 GRID = 48  # cells along the bulk's longest side, for the density of the core
+SEEN_WARNING = 0.5  # below this share of the opaque Gaussians seen by any candidate, a warning
 CORE_SAMPLE = 50_000  # core Gaussians used to frame a view (every one up to this)
 # The candidate and framing rules' version, part of a run's generated-views key: raise it
 # when they change, so an OUT/views/ made by an older rule is made again on resume
@@ -361,6 +363,12 @@ def generate_views(gaussians: GaussianModel | SceneTensors, config: GenerateConf
                      "kept_families": {f: sum(1 for n in sel.model_views if fam[n] == f)
                                        for f in ("outside-in", "inside-out")},
                      "config": asdict(config)}
+    cov = sel.coverage
+    share = cov["seen_by_candidates"] / max(cov["opaque_gaussians"], 1)
+    if share < SEEN_WARNING:  # coverage is measured against what the candidates see: say when that is little
+        logger.warning(f"the candidate views see {cov['seen_by_candidates']} of the {cov['opaque_gaussians']} opaque "
+                       f"Gaussians ({share:.1%}); parts far apart, or too small to see from the framing distance, "
+                       f"are missed: give cameras of your own (--cameras) for such a splat")
     out = GeneratedViews(kept, sel)
     if folder is not None:
         folder = Path(folder)

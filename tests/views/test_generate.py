@@ -147,10 +147,11 @@ def test_bad_generate_config_and_invisible_splats(donut, tmp_path):
     return_codes = []
     for args in (["views", str(tmp_path / "invisible.ply"), "--out", str(tmp_path / "v")],
                  ["views", str(tmp_path / "nan.ply"), "--out", str(tmp_path / "v")],
-                 ["views", str(tmp_path / "nan.ply"), "--drop-invalid", "--out", str(tmp_path / "v")],
-                 ["info", str(tmp_path / "invisible.ply")]):
+                 ["views", str(tmp_path / "nan.ply"), "--drop-invalid", "--out", str(tmp_path / "v")]):
         return_codes.append(main(args))
-    assert return_codes == [2, 2, 2, 2]
+    assert return_codes == [2, 2, 2]
+    # info describes a valid transparent splat (it is a run that cannot make views of it; #42)
+    assert main(["info", str(tmp_path / "invisible.ply")]) == 0
 
 
 @pytest.mark.parametrize("args", [["--up", "sideways"], ["--count", "0"], ["--size", "5", "5"], ["--fov", "wide"]])

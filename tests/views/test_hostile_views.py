@@ -89,3 +89,24 @@ def test_query_cameras_file_bounds(tmp_path, capsys, edit, match):
     with pytest.raises(SystemExit) as e:  # a usage error: argparse exits with 2
         main(["query", str(out), gt["object_categories"][0], "--threshold", "nan"])
     assert e.value.code == 2 and "the share must be in 0..1" in _error_line(capsys.readouterr().err)
+
+
+def test_clusters_far_apart_are_said_to_be_missed(tmp_path, capsys):
+    """Coverage is measured against what the candidates see; when that is a small share of
+    the opaque Gaussians, the views stage says so instead of reporting 100% (#42)."""
+    rng = np.random.default_rng(0)
+    m = np.concatenate([rng.normal(0, 0.3, (740, 3)), rng.normal(0, 0.3, (740, 3)) + 1e4]).astype(np.float32)
+    n = len(m)
+    g = GaussianModel(m, np.full((n, 3), -4.0, np.float32), np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                      np.full(n, 4.0, np.float32), rng.uniform(-1, 1, (n, 1, 3)).astype(np.float32))
+    p = write_gaussians(tmp_path / "two.ply", g)
+    assert main(["views", str(p), "--out", str(tmp_path / "v"), "--count", "8", "--size", "64", "48"]) == 0
+    out = capsys.readouterr().out
+    assert "warning: the candidate views see" in out and "of the 1480 opaque Gaussians" in out
+
+
+def test_up_takes_a_negative_axis(tmp_path, capsys):
+    sparse = _cloud(tmp_path / "sparse.ply", 300)
+    assert main(["views", str(sparse), "--out", str(tmp_path / "v"), "--count", "4", "--size", "64", "48",
+                 "--up", "-y"]) == 0
+    assert "(--up -y)" in capsys.readouterr().out  # argparse alone would take -y for an option
