@@ -136,6 +136,8 @@ class RunConfig:
     device: str = "auto"  # where rendering, the isolated pass and VASD run: auto | cpu | cuda[:N]
     preset: str = "default"  # "paper": built by paper() (recorded in run.json; the sub-configs say what ran)
     model_views: int | None = None  # views SAM and the detector see (None: all; gaussdet.views chooses)
+    mask_views: int | None = None  # views the mask source sees (None: model_views)
+    detect_views: int | None = None  # views the detector sees (None: model_views)
     generated_views: GenerateConfig = field(default_factory=GenerateConfig)  # a scene without cameras (OUT/views/)
     segment_format: str = "ply"  # OUT/segments/: ply | compressed-ply | spz | sog (an output choice: no stage depends on it)
 
@@ -163,11 +165,26 @@ class RunConfig:
                               f"use 'gaussdet query' for new prompts")
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be {' or '.join(PRESETS)}, got '{self.preset}'")
-        validate(self, {"model_views": Integer(1, none="all")})
+        validate(self, {k: Integer(1, none="all") for k in ("model_views", "mask_views", "detect_views")})
         if self.segment_format not in WRITE_FORMATS:
             raise ConfigError(f"segment_format must be one of {', '.join(WRITE_FORMATS)}, got '{self.segment_format}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:
             raise ConfigError(f"label_assignment must be 'vasd' or 'bbox', got '{self.label_assignment}'")
+
+    @property
+    def mask_budget(self) -> int | None:
+        """How many views the mask source sees (None: every camera)."""
+        return self.model_views if self.mask_views is None else self.mask_views
+
+    @property
+    def detect_budget(self) -> int | None:
+        """How many views the detector sees (None: every camera)."""
+        return self.model_views if self.detect_views is None else self.detect_views
+
+    @property
+    def budgeted(self) -> bool:
+        """Whether a budget limits the views some model sees."""
+        return self.mask_budget is not None or self.detect_budget is not None
 
     @property
     def query_texts(self) -> tuple[str, ...]:

@@ -56,6 +56,11 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="views SAM and the detector see, chosen by coverage of the opaque Gaussians (OUT/views.json); "
                         "masks and overlays are still rendered for any --output-views (default: all; a scene "
                         "without cameras: the number of views generated, 48)")
+    p.add_argument("--mask-views", type=model_views, default=None, metavar="N",
+                   help="views the mask source sees, the best-covering N (default: --model-views's)")
+    p.add_argument("--detect-views", type=model_views, default=None, metavar="N",
+                   help="views the detector sees, the best-covering N: of the same coverage order as the mask views, "
+                        "so the smaller budget's views are the larger's first (default: --model-views's)")
     generate_options(p, "--view-size")
     p.add_argument("--segment-format", default="ply", choices=SEGMENT_FORMATS,
                    help="format of OUT/segments/ (compressed-ply, spz and sog open in web viewers as they are)")
@@ -113,7 +118,8 @@ def run_config(args) -> RunConfig:
         vasd=VASDConfig(sbr=not args.no_sbr, ks=ks),
         query=QueryConfig(score_norm=args.score_norm, topk=args.topk),
         label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format,
-        model_views=args.model_views, generated_views=generate_config(args))
+        model_views=args.model_views, mask_views=args.mask_views, detect_views=args.detect_views,
+        generated_views=generate_config(args))
     return cfg.chosen(args.paper, vote_candidates=args.vote_candidates,
                       occlusion_aware=None if args.significance is None else args.significance == "occlusion-aware",
                       repair=args.repair, repair_coherence=args.repair_coherence,

@@ -74,7 +74,7 @@ class Answers:
         if text not in self._sentence_vasd:
             self._sentence_vasd[text] = self.vasd(self.vasd_stats(), self.prompt_detections(text))
         cam = view if isinstance(view, Camera) else self.scene.camera(view)
-        near = nearest_views(self.model_scene.cameras, cam, m)  # rows of the model views
+        near = nearest_views(self.detect_scene.cameras, cam, m)  # rows of the detector's views
         vcfg = self.config.vasd
         prior = self.referring_prior(text)
         qcfg = self.config.query
@@ -106,7 +106,7 @@ class Answers:
             c = np.nonzero(gate & (vis >= VISIBLE_SHARE))[0]
             return c, view_order(view, centres[c], axis)
 
-        cams = self.model_scene.cameras
+        cams = self.detect_scene.cameras
         near_c = [candidates(stats.visibility[r], cams[r]) for r in near]
         return transfer_votes(votes, near_c, candidates(self.output_visibility(cam)[lv], cam))
 

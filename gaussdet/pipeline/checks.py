@@ -95,7 +95,7 @@ def check_inputs(config: RunConfig, scene: Scene, given: GivenDetections, has_gr
         missing = [p for p in prompts if p not in det.prompts]
         if missing:
             raise GaussDetError(f"prompt '{missing[0]}' is not a category of the detection file", given.path(kind))
-        if c.model_views is None and has_cameras:  # else checked once the model views are chosen
+        if c.detect_budget is None and has_cameras:  # else checked once the detector's views are chosen
             given.check_coverage(kind, det, scene.cameras)
     if not need_detector:
         return None
@@ -107,7 +107,7 @@ def check_inputs(config: RunConfig, scene: Scene, given: GivenDetections, has_gr
         detector = build_detector(c.detector, scene, c.seed)
         detector.check_prompts([p for k in need_detector for p in prompts_of(c, k)])
         return detector if has_cameras else None
-    if c.model_views is None and has_cameras and scene.images_dir is not None:
+    if c.detect_budget is None and has_cameras and scene.images_dir is not None:
         scene.check_images()
     return None
 
@@ -115,7 +115,7 @@ def check_inputs(config: RunConfig, scene: Scene, given: GivenDetections, has_gr
 def check_generated(config: RunConfig, scene: Scene, given: GivenDetections) -> None:
     """The checks that need the cameras generated for a scene without them."""
     _check_view_names(config, scene)
-    if config.model_views is None:
+    if config.detect_budget is None:
         for kind in KINDS:
             det = given.get(kind) if prompts_of(config, kind) else None
             if det is not None:

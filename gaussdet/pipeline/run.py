@@ -76,7 +76,7 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
         # Each stage's result once made or read, for the pipeline's life.
         self._tensors: SceneTensors | None = None
         self._keys: dict[str, str] = {}
-        self._model_scene: Scene | None = None
+        self._model_scene: tuple[Scene, Scene, Scene] | None = None  # any model's, the masks', the detector's views
         self._view_stats: dict[str, ViewStats] | None = None
         self._repaired_stats: dict[str, ViewStats] | None = None
         self._label_vasd: dict[str, VASD] | None = None
@@ -162,13 +162,14 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
         """Content fingerprints of the inputs, computed once per pipeline."""
         if part not in self._keys:
             sc, fp = self.scene, self.store.fingerprints
-            if part in ("cameras", "images"):  # what the model stages read: the model views
-                sc = self.model_scene
+            which, _, what = part.rpartition("_")
+            if which in ("mask", "detect"):  # what a model stage reads: that model's views
+                sc = self.mask_scene if which == "mask" else self.detect_scene
             if part == "gaussians":
                 v = gaussians_key(sc, fp)
-            elif part in ("cameras", "all_cameras"):
+            elif what == "cameras":
                 v = cameras_key(sc.cameras)
-            elif part == "images":
+            elif what == "images":
                 v = fp.files(sc.image_path(c) for c in sc.cameras)
             elif part == "gt":
                 v = fp.folder(Path(sc.root) / "gt") if sc.root is not None else "none"

@@ -35,11 +35,11 @@ class Stages:
         if c.masks.path:
             return Path(c.masks.path)
         d = self.store.mask_dir
-        inputs = {"cameras": self._key("cameras"), "masks": asdict(c.masks), "seed": c.seed,
-                  "from": self._key("gt") if c.masks.source == "simulated" else self._key("images")}
+        inputs = {"cameras": self._key("mask_cameras"), "masks": asdict(c.masks), "seed": c.seed,
+                  "from": self._key("gt") if c.masks.source == "simulated" else self._key("mask_images")}
 
         def make():
-            write_masks(self.model_scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
+            write_masks(self.mask_scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
             (d / "done").write_text("ok\n")
             return d
 
@@ -54,11 +54,11 @@ class Stages:
             self._groups = load_given_groups(c.grouping.given, n)
             return self._groups
         mdir, g, fp = self.masks(), c.grouping, self.store.fingerprints
-        if c.model_views is None:
+        if c.mask_budget is None:
             masks_key = fp.folder(mdir, "*.npy")
-        else:  # nothing outside the model views is read, not even to be hashed
-            masks_key = fp.files(mdir / f"{cam.name}_s.npy" for cam in self.model_scene.cameras)
-        base = {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"), "masks": masks_key}
+        else:  # nothing outside the mask views is read, not even to be hashed
+            masks_key = fp.files(mdir / f"{cam.name}_s.npy" for cam in self.mask_scene.cameras)
+        base = {"gaussians": self._key("gaussians"), "cameras": self._key("mask_cameras"), "masks": masks_key}
         extra = self._feature_cameras()
         gkey = asdict(replace(g, given=None))
         if extra:  # the cameras only the renderer reads; without a budget the option changes nothing
@@ -68,7 +68,7 @@ class Stages:
 
         def make():
             fkey = features_key(**base, grouping=g)
-            return build_groups(self.model_scene, mdir, g, (self.store.features_path, fkey),
+            return build_groups(self.mask_scene, mdir, g, (self.store.features_path, fkey),
                                 progress=self.progress, extra_cameras=extra)[0]
 
         self._groups = self.store.cached(
@@ -78,11 +78,11 @@ class Stages:
         return self._groups
 
     def _feature_cameras(self) -> list:
-        """The cameras outside the model views that grouping renders (no model reads them):
+        """The cameras outside the mask views that grouping renders (no model reads them):
         all of them when ``grouping.feature_views`` is "all" and a budget left some out."""
         if self.config.grouping.feature_views != "all" or self.config.grouping.method != "hdbscan":
             return []
-        keep = {c.name for c in self.model_scene.cameras}
+        keep = {c.name for c in self.mask_scene.cameras}
         return [c for c in self.scene.cameras if c.name not in keep]
 
     def detector(self) -> Detector | None:
@@ -104,7 +104,7 @@ class Stages:
         """The run detector's detections of ``prompts``, kept at ``path`` and reused while
         the cameras, the images (or ground truth), the detector and the prompts are the same.
         ``announce``: say so before detecting (prompts asked after the run)."""
-        det_obj, ms = self.detector(), self.model_scene
+        det_obj, ms = self.detector(), self.detect_scene
 
         def make():
             if announce:
@@ -113,8 +113,8 @@ class Stages:
             return detect(ms, det_obj, prompts, self.store.detection_cache_for(self.scene.meta.get("views_key")),
                           what, batch_size=self.config.detector.batch_size, progress=self.progress, log=self.log)
 
-        inputs = {"cameras": self._key("cameras"), "detector": det_obj.name, "config": det_obj.config,
-                  "prompts": prompts, "from": self._key("gt") if det_obj.simulated else self._key("images")}
+        inputs = {"cameras": self._key("detect_cameras"), "detector": det_obj.name, "config": det_obj.config,
+                  "prompts": prompts, "from": self._key("gt") if det_obj.simulated else self._key("detect_images")}
         return self.store.cached(f"detections ({what})", path, inputs, self._timed("detection", make),
                                  lambda: self.store.load_detections(path),
                                  lambda det: self.store.save_detections(path, det))
@@ -132,7 +132,7 @@ class Stages:
         out, todo = {}, {}
         for lv, ids in groups.levels.items():
             st = self.store.stage(f"view statistics ({lv})", self.store.views_path(lv, tag),
-                                  {"gaussians": self._key("gaussians"), "cameras": self._key("cameras"),
+                                  {"gaussians": self._key("gaussians"), "cameras": self._key("detect_cameras"),
                                    "groups": array_digest(ids), "opacity": vcfg.opacity_threshold,
                                    "sig": vcfg.significance_threshold, "occlusion_aware": vcfg.occlusion_aware})
             out[lv] = self.store.reuse(st, lambda lv=lv: self.store.load_view_stats(lv, tag))
@@ -143,7 +143,7 @@ class Stages:
         batches = [list(todo)] if vcfg.occlusion_aware and todo else [[lv] for lv in todo]
         compute = self._timed("vasd_views", compute_levels_view_stats)
         for batch in batches:
-            made = compute(self.scene_tensors, self.model_scene.cameras, {lv: groups.levels[lv] for lv in batch},
+            made = compute(self.scene_tensors, self.detect_scene.cameras, {lv: groups.levels[lv] for lv in batch},
                            vcfg, self.progress)
             for lv in batch:
                 out[lv] = self.store.keep(todo[lv], made[lv], lambda vs, lv=lv: self.store.save_view_stats(lv, tag, vs))

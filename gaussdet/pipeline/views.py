@@ -3,7 +3,8 @@
 A scene without cameras gets generated views (``OUT/views/``: cameras.json, images,
 views.json); cameras without images get them rendered (``OUT/views/images/``) when a
 model reads them; ``config.model_views`` limits what SAM and the detector see to the
-views :func:`gaussdet.views.choose_views` picks (``OUT/views.json``).
+views :func:`gaussdet.views.choose_views` picks (``OUT/views.json``), or
+``mask_views`` / ``detect_views`` each model's alone.
 """
 
 from __future__ import annotations
@@ -45,10 +46,14 @@ class ViewsStage:
         return masks or bool(c.detector.name and c.detector.name != "simulated")
 
     def generation_config(self) -> GenerateConfig:
-        """How views are generated for a scene without cameras (``--model-views`` sets
-        their number)."""
-        g = self.config.generated_views
-        return g if self.config.model_views is None else replace(g, count=self.config.model_views)
+        """How views are generated for a scene without cameras (the larger of the model-view
+        budgets sets their number)."""
+        g, budgets = self.config.generated_views, self._budgets()
+        return g if not budgets else replace(g, count=max(budgets))
+
+    def _budgets(self) -> list[int]:
+        c = self.config
+        return [b for b in (c.mask_budget, c.detect_budget) if b is not None]
 
     def _generated_scene(self, scene: Scene) -> Scene:
         gcfg = self.generation_config()
@@ -83,65 +88,104 @@ class ViewsStage:
 
     @property
     def model_scene(self) -> Scene:
-        """The scene as SAM and the detector see it: its cameras limited to the model views
-        the views stage chose (``config.model_views``; all cameras when None). Masks,
-        detections, grouping and VASD read only these views; output masks are rendered at
-        any camera of :attr:`scene`."""
+        """The scene as the models see it: its cameras limited to the views the views stage
+        chose for any model (the larger budget's; all cameras without one). Output masks are
+        rendered at any camera of :attr:`scene`."""
+        return self._model_scenes()[0]
+
+    @property
+    def mask_scene(self) -> Scene:
+        """The views the mask source sees (``config.mask_budget``): masks and the instance
+        features are made from these alone."""
+        return self._model_scenes()[1]
+
+    @property
+    def detect_scene(self) -> Scene:
+        """The views the detector sees (``config.detect_budget``): detections, VASD's view
+        statistics and the view-dependent answers read these alone."""
+        return self._model_scenes()[2]
+
+    def view_selection(self) -> ViewSelection | None:
+        """OUT/views.json's selection (None when every camera is every model's view). One
+        greedy coverage order serves both budgets: each takes its first views, so the smaller
+        budget's views are the larger's best-covering ones."""
+        budgets, cams = self._budgets(), self.scene.cameras
+        if not budgets or min(budgets) >= len(cams):
+            return None
+        vcfg = ViewsConfig(count=min(max(budgets), len(cams)))
+
+        def choose():
+            return choose_views(self.scene_tensors, cams, vcfg, self.progress)
+
+        def save(sel: ViewSelection):
+            self.store.save_view_selection(self._with_budgets(sel))
+
+        sel = self.store.cached("views", self.store.view_selection_path,
+                                {"gaussians": self._key("gaussians"), "cameras": self._key("all_cameras"),
+                                 "views": asdict(vcfg)},
+                                self._timed("views", choose), self.store.load_view_selection, save)
+        return self._with_budgets(sel)
+
+    def _with_budgets(self, sel: ViewSelection) -> ViewSelection:
+        """``sel`` with the views each model sees (its order's first ``budget``, or all)."""
+        c, names = self.config, [cam.name for cam in self.scene.cameras]
+        sel.mask_views = names if c.mask_budget is None else sel.model_views[:c.mask_budget]
+        sel.detect_views = names if c.detect_budget is None else sel.model_views[:c.detect_budget]
+        return sel
+
+    def _model_scenes(self) -> tuple[Scene, Scene, Scene]:
         if self._model_scene is None:
             self._model_scene = self._choose_model_views()
         return self._model_scene
 
-    def view_selection(self) -> ViewSelection | None:
-        """OUT/views.json's selection (None when every camera is a model view)."""
-        n = self.config.model_views
-        if n is None or n >= len(self.scene.cameras):
-            return None
-        vcfg = ViewsConfig(count=n)
-
-        def choose():
-            return choose_views(self.scene_tensors, self.scene.cameras, vcfg, self.progress)
-
-        return self.store.cached("views", self.store.view_selection_path,
-                                 {"gaussians": self._key("gaussians"), "cameras": self._key("all_cameras"),
-                                  "views": asdict(vcfg)},
-                                 self._timed("views", choose), self.store.load_view_selection,
-                                 self.store.save_view_selection)
-
-    def _choose_model_views(self) -> Scene:
-        n, cams = self.config.model_views, self.scene.cameras
-        if n is not None and n > len(cams):
-            self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
+    def _choose_model_views(self) -> tuple[Scene, Scene, Scene]:
+        cams, budgets = self.scene.cameras, self._budgets()
+        for n in budgets:
+            if n > len(cams):
+                self.msg.info(f"model views: {n} asked, the scene has {len(cams)} cameras: using all of them")
         sel = self.view_selection()
-        if n is None:  # every camera; their detections and images were checked before the views stage
-            return self.scene
-        scene = self.scene
-        if sel is not None:
-            keep = set(sel.model_views)
-            scene = replace(self.scene, cameras=[c for c in cams if c.name in keep])
+        if not budgets:  # every camera; their detections and images were checked before the views stage
+            return self.scene, self.scene, self.scene
+
+        def limited(names) -> Scene:
+            keep = set(names)
+            return self.scene if len(keep) >= len(cams) else replace(self.scene, cameras=[c for c in cams
+                                                                                          if c.name in keep])
+
+        if sel is None:
+            model = masks = detect = self.scene
+        else:
+            masks, detect = limited(sel.mask_views), limited(sel.detect_views)
+            model = masks if len(masks.cameras) >= len(detect.cameras) else detect  # what any model sees
             cov = sel.coverage
-            self.msg.info(f"model views: {len(scene.cameras)} of {len(cams)} cameras (OUT/views.json); opaque "
+            self.msg.info(f"model views: {len(model.cameras)} of {len(cams)} cameras (OUT/views.json); opaque "
                           f"Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
                           f"{cov['chosen_seen_ge3']:.1%} (all cameras: {cov['candidates_seen_ge1']:.1%} / "
                           f"{cov['candidates_seen_ge3']:.1%})")
-        for kind in KINDS:  # a budget's views, all of them or not: their detections must be there
-            det = self.given.get(kind) if prompts_of(self.config, kind) else None
-            if det is not None:
-                self.given.check_coverage(kind, det, scene.cameras)
-        if self.config.detector.name and self.config.detector.name not in ("simulated",):
-            scene.check_images()
-        return scene
+            if len(masks.cameras) != len(detect.cameras):
+                self.msg.info(f"mask views: {len(masks.cameras)}; detector views: {len(detect.cameras)}, the first "
+                              f"{min(len(masks.cameras), len(detect.cameras))} of them the same")
+        if self.config.detect_budget is not None:  # else checked before the views stage
+            for kind in KINDS:  # a budget's views, all of them or not: their detections must be there
+                det = self.given.get(kind) if prompts_of(self.config, kind) else None
+                if det is not None:
+                    self.given.check_coverage(kind, det, detect.cameras)
+            if self.config.detector.name and self.config.detector.name not in ("simulated",):
+                detect.check_images()
+        return model, masks, detect
 
     def plan(self) -> str:
         """One line: how many images each model is run on (a run's cost is its model calls)."""
-        c, ms = self.config, self.model_scene
-        n, total = len(ms.cameras), len(self.scene.cameras)
-        parts = [f"{n} of {total} views to the models"]
+        c, total = self.config, len(self.scene.cameras)
+        n, nm, nd = (len(s.cameras) for s in self._model_scenes())
+        parts = [f"{n} of {total} views to the models" if nm == nd else
+                 f"{n} of {total} views to the models ({nm} to the mask source, {nd} to the detector)"]
         if not c.grouping.given and self._groups is None and not c.masks.path:
-            parts.append(f"{c.masks.source} masks on {n} images")
+            parts.append(f"{c.masks.source} masks on {nm} images")
         for kind in KINDS:
             prompts = prompts_of(c, kind)
             if prompts and self.given.get(kind) is None and c.detector.name:
                 # Qwen2.5-VL: one call per image and prompt; open-set detectors batch the prompts
-                parts.append(f"detector {c.detector.name} on {n} images for {len(prompts)} "
+                parts.append(f"detector {c.detector.name} on {nd} images for {len(prompts)} "
                              f"{'label' if kind == 'labels' else 'sentence'} prompt{'s' * (len(prompts) != 1)}")
         return "plan: " + "; ".join(parts)

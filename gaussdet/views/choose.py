@@ -71,6 +71,8 @@ class ViewSelection:
     coverage: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     generated: dict = field(default_factory=dict)  # generated views: framing, families (gaussdet.views.generate)
+    mask_views: list[str] | None = None  # the views the mask source sees (a run's budgets: gaussdet.pipeline)
+    detect_views: list[str] | None = None  # the views the detector sees
 
     def save(self, path: str | os.PathLike) -> None:
         write_json(path, asdict(self))
@@ -80,7 +82,8 @@ class ViewSelection:
         try:
             d = json.loads(Path(path).read_text())
             sel = cls(list(d["candidates"]), list(d["model_views"]), dict(d.get("coverage", {})),
-                      dict(d.get("config", {})), dict(d.get("generated", {})))
+                      dict(d.get("config", {})), dict(d.get("generated", {})),
+                      *(None if d.get(k) is None else list(d[k]) for k in ("mask_views", "detect_views")))
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise GaussDetError(f"not a views.json ({type(e).__name__}: {e})", path) from None
         if not set(sel.model_views) <= set(sel.candidates):

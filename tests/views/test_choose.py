@@ -119,3 +119,28 @@ def test_model_views_bad_input_and_clamping(scene, tmp_path, capsys):
         from gaussdet.config import RunConfig
 
         RunConfig(labels=("a",), model_views=0)
+
+
+def test_mask_and_detector_budgets_apart(scene, tmp_path, capsys):
+    """#41: --mask-views and --detect-views: the mask source sees only its views, the
+    detector only its own, both the first of one coverage order, listed in views.json."""
+    a = tmp_path / "a"
+    assert _run(scene, a, "--mask-source", "simulated", "--detector", "simulated", "--mask-views", "8",
+                "--detect-views", "4") == 0
+    out = capsys.readouterr().out
+    assert ("plan: 8 of 12 views to the models (8 to the mask source, 4 to the detector); simulated masks on 8 "
+            "images; detector simulated on 4 images") in out
+    views = json.loads((a / "views.json").read_text())
+    assert len(views["mask_views"]) == 8 and views["detect_views"] == views["mask_views"][:4]
+    made = {p.name[:-len("_s.npy")] for p in (a / "instance_masks").glob("*_s.npy")}
+    assert made == set(views["mask_views"])
+    det = json.loads((a / "detections" / "labels.json").read_text())
+    assert {im["file_name"].rsplit(".", 1)[0] for im in det["images"]} == set(views["detect_views"])
+    stats = np.load(a / "vasd" / "views_s.npz")
+    assert len(stats["visibility"]) == 4  # VASD reads the detector's views alone
+    # masks on every view, the detector on a quarter: the masks are all the cameras'
+    b = tmp_path / "b"
+    assert _run(scene, b, "--mask-source", "simulated", "--detector", "simulated", "--detect-views", "3") == 0
+    assert "plan: 12 of 12 views to the models (12 to the mask source, 3 to the detector)" in capsys.readouterr().out
+    assert len(list((b / "instance_masks").glob("*_s.npy"))) == 12
+    assert len(json.loads((b / "detections" / "labels.json").read_text())["images"]) == 3
