@@ -22,6 +22,13 @@ views, scored at the original evaluation cameras, against the captured all-views
 with the share of object Gaussians seen in >= 3 views against a dense reference (every
 candidate and every captured view).
 
+    python benchmarks/views.py --part detect --keep DIR [--fractions 1,2,4] > benchmarks/results/views_detect_cluttered.json
+
+detect (#41): masks on every view, the detector on 1/k of them (``--detect-views``), against
+all views; each budgeted run starts from a copy of the all-views run's masks, groups and
+per-image detection cache (``--keep``: the budget part's ``run_1``, made here when missing),
+so only the detector's views' statistics, VASD and the answers are new.
+
 split (after a kept budget run): where a budget loses. The budgeted run again with the
 instance groups of the all-views run given (grouping from every view's masks, detections
 and VASD from the model views only), against both runs.
@@ -125,6 +132,58 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
     return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks at default noise (synthetic benchmark); masks scored at the "
                     "evaluation frames whether or not the models saw them"}
+
+
+def detect(preset: str, seeds: list[int], fractions: list[int], keep: str) -> dict:
+    import shutil
+
+    from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
+    from gaussdet.eval.ablations import run_variants
+    from gaussdet.synth.scene import make_scene
+    from gaussdet.synth.write import write_scene
+
+    per_seed: dict = {}
+    for seed in seeds:
+        root = Path(keep) / f"{preset}_{seed}"
+        sd = root / "scene"
+        if not (sd / "gt" / "scene.json").is_file():
+            write_scene(make_scene(preset, seed), sd, progress=False)
+        gt = json.loads((sd / "gt" / "scene.json").read_text())
+        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+        scene = open_scene(sd)
+        n_views = len(scene.cameras)
+        base = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
+                         masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
+                         views=gt["eval_frames"], seed=seed)
+        rows = {}
+        for f in fractions:
+            count = None if f == 1 else max(2, n_views // f)
+            out = root / ("run_1" if f == 1 else f"run_det_{f}")
+            if f != 1 and not out.exists():  # the all-views run's masks, groups and detection cache serve
+                shutil.copytree(root / "run_1", out, ignore=shutil.ignore_patterns(
+                    "vasd", "scores", "segments", "masks", "overlays", "query"))
+            t = time.perf_counter()
+            pipe = Pipeline(scene, replace(base, detect_views=count), out, progress=False, log=lambda *a: None)
+            pipe.run(write_outputs=False)
+            table = run_variants(pipe, gt["eval_frames"], root / f"eval_det_{f}", sd / "gt" / "lerf_ovs",
+                                 sd / "gt" / "ref_lerf", ("gaussdet",))["gaussdet"]
+            nm, nd = len(pipe.mask_scene.cameras), len(pipe.detect_scene.cameras)
+            rows["all" if count is None else f"1/{f}"] = {
+                "mask_views": nm, "detect_views": nd, "lerf_ovs_miou": round(table["lerf_ovs_miou"], 4),
+                "ref_lerf_miou": round(table["ref_lerf_miou"], 4),
+                "calls": {"sam_images": nm, "qwen_calls": nd * (len(base.labels) + len(sents))},
+                "seconds": round(time.perf_counter() - t, 1)}
+        per_seed[seed] = {"views": n_views, "budgets": rows}
+    names = list(next(iter(per_seed.values()))["budgets"])
+    mean = {n: {k: round(float(np.mean([per_seed[s]["budgets"][n][k] for s in seeds])), 4)
+                for k in ("lerf_ovs_miou", "ref_lerf_miou")} for n in names}
+    for n in names:
+        if "all" in mean:
+            mean[n]["delta_vs_all"] = {k: round(mean[n][k] - mean["all"][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
+    return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
+            "note": "simulated detector and masks at default noise; masks on every view, the detector on the "
+                    "budget's views (the first of the views stage's coverage order); masks scored at the "
+                    "evaluation frames"}
 
 
 def split(keep: str, fractions: list[int], preset: str, seeds: list[int]) -> dict:
@@ -259,7 +318,7 @@ def generated(preset: str, seeds: list[int], keep: str, counts: list[int | None]
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["budget", "split", "generated"], default="budget")
+    ap.add_argument("--part", choices=["budget", "split", "generated", "detect"], default="budget")
     ap.add_argument("--counts", default="same", help="--part generated: views to generate ('same' = as captured)")
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
@@ -276,6 +335,10 @@ def main() -> None:
         counts = [None if c == "same" else int(c) for c in a.counts.split(",")]
         res = {"benchmark": "views", "part": "generated", "machine": machine(),
                **generated(a.preset, seeds, a.keep, counts)}
+    elif a.part == "detect":
+        if not a.keep:
+            ap.error("--part detect starts from a kept all-views run: give --keep DIR")
+        res = {"benchmark": "views", "part": "detect", "machine": machine(), **detect(a.preset, seeds, fr, a.keep)}
     elif a.part == "split":
         if not a.keep:
             ap.error("--part split reads a kept budget run: give --keep DIR")
