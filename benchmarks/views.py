@@ -56,25 +56,33 @@ def _write(path: Path, row: dict) -> None:
     tmp.replace(path)
 
 
-def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None, variants=()) -> dict:
-    from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
-    from gaussdet.eval.ablations import run_variants
+def _seed_run(root: Path, preset: str, seed: int):
+    """A seed's synthetic scene under ``root/scene`` (made when missing), its ground truth,
+    referring sentences, the opened scene and the benchmark's default run configuration."""
+    from gaussdet import DetectorConfig, MaskConfig, RunConfig, open_scene
     from gaussdet.synth.scene import make_scene
     from gaussdet.synth.write import write_scene
+
+    sd = root / "scene"
+    if not (sd / "gt" / "scene.json").is_file():
+        write_scene(make_scene(preset, seed), sd, progress=False)
+    gt = json.loads((sd / "gt" / "scene.json").read_text())
+    sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
+    base = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
+                     masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
+                     views=gt["eval_frames"], seed=seed)
+    return sd, gt, sents, open_scene(sd), base
+
+
+def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None, variants=()) -> dict:
+    from gaussdet import Pipeline
+    from gaussdet.eval.ablations import run_variants
 
     per_seed: dict = {}
     for seed in seeds:
         root = Path(keep) / f"{preset}_{seed}" if keep else Path(tempfile.mkdtemp())
-        sd = root / "scene"
-        if not (sd / "gt" / "scene.json").is_file():
-            write_scene(make_scene(preset, seed), sd, progress=False)
-        gt = json.loads((sd / "gt" / "scene.json").read_text())
-        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-        scene = open_scene(sd)
+        sd, gt, sents, scene, base = _seed_run(root, preset, seed)
         n_views = len(scene.cameras)
-        base = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
-                         masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
-                         views=gt["eval_frames"], seed=seed)
         rows = {}
         for f in fractions:
             count = None if f == 1 else max(2, n_views // f)
@@ -137,24 +145,14 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
 def detect(preset: str, seeds: list[int], fractions: list[int], keep: str) -> dict:
     import shutil
 
-    from gaussdet import DetectorConfig, MaskConfig, Pipeline, RunConfig, open_scene
+    from gaussdet import Pipeline
     from gaussdet.eval.ablations import run_variants
-    from gaussdet.synth.scene import make_scene
-    from gaussdet.synth.write import write_scene
 
     per_seed: dict = {}
     for seed in seeds:
         root = Path(keep) / f"{preset}_{seed}"
-        sd = root / "scene"
-        if not (sd / "gt" / "scene.json").is_file():
-            write_scene(make_scene(preset, seed), sd, progress=False)
-        gt = json.loads((sd / "gt" / "scene.json").read_text())
-        sents = list(dict.fromkeys(e["sentence"] for e in gt["referring"]))
-        scene = open_scene(sd)
+        sd, gt, sents, scene, base = _seed_run(root, preset, seed)
         n_views = len(scene.cameras)
-        base = RunConfig(labels=gt["object_categories"], queries=gt["object_categories"], referring=sents,
-                         masks=MaskConfig(source="simulated"), detector=DetectorConfig(name="simulated"),
-                         views=gt["eval_frames"], seed=seed)
         rows = {}
         for f in fractions:
             count = None if f == 1 else max(2, n_views // f)
