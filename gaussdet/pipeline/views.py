@@ -157,14 +157,14 @@ class ViewsStage:
         else:
             masks, detect = limited(sel.mask_views), limited(sel.detect_views)
             model = masks if len(masks.cameras) >= len(detect.cameras) else detect  # what any model sees
-            cov = sel.coverage
-            self.msg.info(f"model views: {len(model.cameras)} of {len(cams)} cameras (OUT/views.json); opaque "
-                          f"Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
+            cov, nm, nd = sel.coverage, len(masks.cameras), len(detect.cameras)
+            self.msg.info(f"model views: {len(sel.model_views)} of {len(cams)} cameras chosen (OUT/views.json); "
+                          f"opaque Gaussians seen in >= 1 / >= 3 of them: {cov['chosen_seen_ge1']:.1%} / "
                           f"{cov['chosen_seen_ge3']:.1%} (all cameras: {cov['candidates_seen_ge1']:.1%} / "
                           f"{cov['candidates_seen_ge3']:.1%})")
-            if len(masks.cameras) != len(detect.cameras):
-                self.msg.info(f"mask views: {len(masks.cameras)}; detector views: {len(detect.cameras)}, the first "
-                              f"{min(len(masks.cameras), len(detect.cameras))} of them the same")
+            if nm != nd:
+                self.msg.info(f"mask views: {nm}; detector views: {nd} (the "
+                              f"{'detector' if nd < nm else 'mask source'}'s are among the other's)")
         if self.config.detect_budget is not None:  # else checked before the views stage
             for kind in KINDS:  # a budget's views, all of them or not: their detections must be there
                 det = self.given.get(kind) if prompts_of(self.config, kind) else None
