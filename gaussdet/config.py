@@ -109,7 +109,7 @@ class DetectorConfig:
         keys = ("model", "endpoint", "threshold", "text_threshold", "nms_iou", "device", "concurrency",
                 "max_new_tokens")
         opts = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
-        if self.name == "qwen-openai":
+        if self.name in ("qwen-openai", "qwen3-openai"):  # the endpoint clients
             opts.update(timeout=self.timeout, retries=self.retries)
             key = self.api_key or os.environ.get(API_KEY_ENV)
             if key:

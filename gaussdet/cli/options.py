@@ -20,7 +20,8 @@ if TYPE_CHECKING:
 
 # These lists are the registry's and the synthetic presets' names; tests/test_cli_startup.py
 # checks they stay equal (the CLI does not import those modules to learn them).
-DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "simulated", "yolo-world")
+DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "qwen3", "qwen3-openai", "simulated",
+                  "yolo-world")
 SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 MASK_SOURCES = ("sam", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
@@ -163,17 +164,17 @@ def generate_config(args, count=None):
 def detector_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", choices=DETECTOR_NAMES, help="the 2D detector backend")
     p.add_argument("--model", help="weights: a local path or a hub name (default: the backend's)")
-    p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai)")
+    p.add_argument("--endpoint", help="OpenAI-compatible server URL (qwen-openai, qwen3-openai)")
     p.add_argument("--api-key", help="bearer token for --endpoint (or $GAUSSDET_API_KEY; never saved)")
     p.add_argument("--threshold", type=float, help="score threshold (default: the backend's)")
     p.add_argument("--text-threshold", type=float, help="Grounding DINO text threshold (default: 0.25)")
     p.add_argument("--nms-iou", type=float, help="class-wise NMS IoU (default: the backend's)")
     device_option(p)
-    p.add_argument("--concurrency", type=int, help="qwen-openai: requests in flight (default: 8)")
-    p.add_argument("--max-new-tokens", type=int, help="Qwen2.5-VL reply length (default: 512)")
-    p.add_argument("--timeout", type=float, default=60.0, help="qwen-openai: seconds per request")
+    p.add_argument("--concurrency", type=int, help="qwen(3)-openai: requests in flight (default: 8)")
+    p.add_argument("--max-new-tokens", type=int, help="Qwen-VL reply length (default: 512)")
+    p.add_argument("--timeout", type=float, default=60.0, help="qwen(3)-openai: seconds per request")
     p.add_argument("--retries", type=int, default=2,
-                   help="qwen-openai: further tries on connection errors, 429 and 5xx (with backoff)")
+                   help="qwen(3)-openai: further tries on connection errors, 429 and 5xx (with backoff)")
     p.add_argument("--batch-size", type=int, help="images handed to the detector at once (default: the backend's)")
 
 

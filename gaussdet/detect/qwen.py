@@ -1,8 +1,11 @@
-"""Qwen2.5-VL grounding: the paper's prompt, tolerant reply parsing, coordinate mapping.
+"""Qwen-VL grounding: the paper's prompt, tolerant reply parsing, coordinate mapping.
 
-The model answers with boxes in the pixels of its *resized input* (``smart_resize``
-to multiples of 28), so boxes are mapped back to the original image with separate x and
-y scales taken from the processor's ``image_grid_thw`` (grid in 14-px patches).
+Qwen2.5-VL answers with boxes in the pixels of its *resized input* (``smart_resize`` to
+multiples of 28), so boxes are mapped back to the original image with separate x and y
+scales taken from the processor's ``image_grid_thw`` (grid in 14-px patches). Qwen3-VL
+answers on a relative 0-1000 grid over the image, whatever its input size (``GRID``):
+reading one convention as the other puts every box in the wrong place without an error,
+so each detector class names its own.
 """
 
 from __future__ import annotations
@@ -95,10 +98,17 @@ def smart_resize(h: int, w: int, factor: int = 28, min_pixels: int = 3136, max_p
     return hb, wb
 
 
-def map_boxes(boxes, input_hw: tuple[int, int], orig_hw: tuple[int, int]) -> np.ndarray:
-    """Boxes in model-input pixels -> original pixels (separate x and y scales)."""
+RELATIVE_GRID = 1000  # Qwen3-VL's box coordinates: 0..1000 across the image
+
+
+def map_boxes(boxes, input_hw: tuple[int, int] | None, orig_hw: tuple[int, int], grid: int | None = None) -> np.ndarray:
+    """Boxes [K, 4] xyxy -> original pixels: from model-input pixels [h, w] (Qwen2.5-VL;
+    separate x and y scales), or, with ``grid``, from a 0..grid relative grid (Qwen3-VL)."""
     b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    sy, sx = orig_hw[0] / input_hw[0], orig_hw[1] / input_hw[1]
+    if grid:
+        sy, sx = orig_hw[0] / grid, orig_hw[1] / grid
+    else:
+        sy, sx = orig_hw[0] / input_hw[0], orig_hw[1] / input_hw[1]
     return b * [sx, sy, sx, sy]
 
 
@@ -108,15 +118,16 @@ def shuffled(prompts: list[str], image_name: str, seed: int) -> list[int]:
     return rng.permutation(len(prompts)).tolist()
 
 
-def detections_from_replies(replies, orig_hw: tuple[int, int]) -> Detected:
+def detections_from_replies(replies, orig_hw: tuple[int, int], grid: int | None = None) -> Detected:
     """(prompt index, reply text, model input [h, w]) per prompt of one image -> its
-    detections in original pixels and the boxes dropped (unreadable or bad), by reason."""
+    detections in original pixels and the boxes dropped (unreadable or bad), by reason.
+    ``grid``: the replies' boxes are on a relative 0..grid grid (Qwen3-VL)."""
     h, w = orig_hw
     boxes, labels, bad = [], [], 0
     for i, reply, input_hw in replies:
         bx, nb = parse_qwen_reply(reply)
         bad += nb
-        for b in map_boxes(bx, input_hw, (h, w)):
+        for b in map_boxes(bx, input_hw, (h, w), grid):
             boxes.append(b)
             labels.append(i)
     d, dropped = clean_boxes(boxes, labels, None, w, h)
@@ -126,22 +137,28 @@ def detections_from_replies(replies, orig_hw: tuple[int, int]) -> Detected:
 class QwenDetector(Detector):
     """Qwen2.5-VL-Instruct through transformers; one prompt per class, all boxes kept."""
 
-    def __init__(self, model: str = "Qwen/Qwen2.5-VL-7B-Instruct", device: str | None = None,
+    NAME, TITLE, MODEL_CLASS, DEFAULT_MODEL = "qwen", "Qwen2.5-VL", "Qwen2_5_VLForConditionalGeneration", \
+        "Qwen/Qwen2.5-VL-7B-Instruct"
+    GRID: int | None = None  # the boxes' convention: model-input pixels
+    PATCH = 14  # pixels a patch of image_grid_thw covers
+
+    def __init__(self, model: str | None = None, device: str | None = None,
                  max_new_tokens: int = 512, seed: int = 0, min_pixels: int | None = None,
                  max_pixels: int | None = None, model_obj=None, processor=None, **_):
-        super().__init__("qwen", {"model": str(model), "max_new_tokens": max_new_tokens, "seed": seed,
-                                  "min_pixels": min_pixels, "max_pixels": max_pixels})
+        model = model or self.DEFAULT_MODEL
+        super().__init__(self.NAME, {"model": str(model), "max_new_tokens": max_new_tokens, "seed": seed,
+                                     "min_pixels": min_pixels, "max_pixels": max_pixels})
         self.max_new_tokens, self.seed = max_new_tokens, seed
         if model_obj is None:
             def load():
-                from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
+                import transformers  # optional extra
 
                 kw = {k: v for k, v in (("min_pixels", min_pixels), ("max_pixels", max_pixels)) if v}
-                return (Qwen2_5_VLForConditionalGeneration.from_pretrained(
+                return (getattr(transformers, self.MODEL_CLASS).from_pretrained(
                     model, torch_dtype="auto", device_map=device or ("auto" if torch.cuda.is_available() else None)),
-                    AutoProcessor.from_pretrained(model, **kw))
+                    transformers.AutoProcessor.from_pretrained(model, **kw))
 
-            model_obj, processor = load_pretrained("Qwen2.5-VL", model, load)
+            model_obj, processor = load_pretrained(self.TITLE, model, load)
         self.model, self.processor = model_obj.eval(), processor
 
     def generate(self, image: np.ndarray, target: str) -> tuple[str, tuple[int, int]]:
@@ -154,14 +171,24 @@ class QwenDetector(Detector):
             out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
         reply = self.processor.batch_decode(out[:, inputs["input_ids"].shape[1]:], skip_special_tokens=True)[0]
         t, gh, gw = (int(x) for x in inputs["image_grid_thw"][0])
-        return reply, (gh * 14, gw * 14)
+        return reply, (gh * self.PATCH, gw * self.PATCH)
 
     def detect(self, image, prompts, image_name=""):
         replies = []
         for i in shuffled(prompts, image_name, self.seed):
             reply, input_hw = self.generate(image, prompts[i])
             replies.append((i, reply, input_hw))
-        return detections_from_replies(replies, image.shape[:2])
+        return detections_from_replies(replies, image.shape[:2], self.GRID)
+
+
+class Qwen3Detector(QwenDetector):
+    """Qwen3-VL-Instruct through transformers: the paper's prompt, its boxes read on
+    Qwen3-VL's relative 0-1000 grid."""
+
+    NAME, TITLE, MODEL_CLASS, DEFAULT_MODEL = "qwen3", "Qwen3-VL", "Qwen3VLForConditionalGeneration", \
+        "Qwen/Qwen3-VL-8B-Instruct"
+    GRID = RELATIVE_GRID
+    PATCH = 16
 
 
 RETRYABLE_HTTP = {429} | set(range(500, 600))
@@ -183,11 +210,15 @@ class QwenOpenAIDetector(Detector):
     the first failure cancels the requests not yet sent: :meth:`time_bound` holds.
     """
 
-    def __init__(self, endpoint: str | None = None, model: str = "Qwen/Qwen2.5-VL-7B-Instruct", api_key: str | None = None,
+    NAME, DEFAULT_MODEL = "qwen-openai", "Qwen/Qwen2.5-VL-7B-Instruct"
+    GRID: int | None = None  # the boxes' convention: model-input pixels (smart_resize reproduced here)
+
+    def __init__(self, endpoint: str | None = None, model: str | None = None, api_key: str | None = None,
                  concurrency: int = 8, retries: int = 2, timeout: float = 60.0, max_new_tokens: int = 512,
                  seed: int = 0, min_pixels: int = 3136, max_pixels: int = 12845056, **_):
+        model = model or self.DEFAULT_MODEL
         if not endpoint:
-            raise GaussDetError("qwen-openai needs --endpoint (e.g. http://localhost:8000/v1)")
+            raise GaussDetError(f"{self.NAME} needs --endpoint (e.g. http://localhost:8000/v1)")
         url = urllib.parse.urlparse(endpoint)
         if url.scheme not in ("http", "https") or not url.netloc:
             raise GaussDetError("not an http(s) URL (e.g. http://localhost:8000/v1)", endpoint)
@@ -195,8 +226,8 @@ class QwenOpenAIDetector(Detector):
             raise GaussDetError(f"--timeout must be > 0 seconds, got {timeout}")
         if retries is None or int(retries) < 0:
             raise GaussDetError(f"--retries must be >= 0, got {retries}")
-        super().__init__("qwen-openai", {"endpoint": endpoint, "model": model, "max_new_tokens": max_new_tokens,
-                                         "seed": seed, "min_pixels": min_pixels, "max_pixels": max_pixels})
+        super().__init__(self.NAME, {"endpoint": endpoint, "model": model, "max_new_tokens": max_new_tokens,
+                                     "seed": seed, "min_pixels": min_pixels, "max_pixels": max_pixels})
         self.endpoint = endpoint.rstrip("/")
         if not self.endpoint.endswith("/chat/completions"):
             self.endpoint += "/chat/completions"
@@ -283,10 +314,17 @@ class QwenOpenAIDetector(Detector):
         out = []
         for k, (img, _) in enumerate(items):
             h, w = img.shape[:2]
-            input_hw = smart_resize(h, w, 28, self.min_pixels, self.max_pixels)
+            input_hw = None if self.GRID else smart_resize(h, w, 28, self.min_pixels, self.max_pixels)
             out.append(detections_from_replies(
-                [(i, rep, input_hw) for (kk, i, _), rep in zip(jobs, replies) if kk == k], (h, w)))
+                [(i, rep, input_hw) for (kk, i, _), rep in zip(jobs, replies) if kk == k], (h, w), self.GRID))
         return out
+
+
+class Qwen3OpenAIDetector(QwenOpenAIDetector):
+    """Qwen3-VL against an OpenAI-compatible server: its boxes on the relative 0-1000 grid."""
+
+    NAME, DEFAULT_MODEL = "qwen3-openai", "Qwen/Qwen3-VL-8B-Instruct"
+    GRID = RELATIVE_GRID
 
 
 def chat_content(raw: bytes, endpoint: str) -> str:

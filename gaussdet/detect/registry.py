@@ -14,6 +14,8 @@ from gaussdet.errors import ConfigError
 DETECTORS: dict[str, tuple[str, str]] = {
     "qwen": ("gaussdet.detect.qwen", "QwenDetector"),
     "qwen-openai": ("gaussdet.detect.qwen", "QwenOpenAIDetector"),
+    "qwen3": ("gaussdet.detect.qwen", "Qwen3Detector"),
+    "qwen3-openai": ("gaussdet.detect.qwen", "Qwen3OpenAIDetector"),
     "owlv2": ("gaussdet.detect.hf_open", "Owlv2Detector"),
     "grounding-dino": ("gaussdet.detect.hf_open", "GroundingDinoDetector"),
     "yolo-world": ("gaussdet.detect.hf_open", "YoloWorldDetector"),

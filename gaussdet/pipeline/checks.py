@@ -21,7 +21,7 @@ from gaussdet.sources import build_detector, check_mask_source
 from gaussdet.utils.log import Messages
 
 KINDS = ("labels", "referring")
-CHEAP_DETECTORS = ("simulated", "qwen-openai")  # built to check prompts before any work
+CHEAP_DETECTORS = ("simulated", "qwen-openai", "qwen3-openai")  # built to check prompts before any work
 
 
 def prompts_of(config: RunConfig, kind: str) -> tuple[str, ...]:

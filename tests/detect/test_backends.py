@@ -47,6 +47,31 @@ def test_coordinate_mapping_and_smart_resize():
     assert shuffled(["a", "b", "c", "d", "e"], "f1", 0) == shuffled(["a", "b", "c", "d", "e"], "f1", 0)
 
 
+def test_qwen3_reads_its_0_1000_grid_and_qwen25_its_input_pixels():
+    """#40: one reply, two conventions. Qwen3-VL's bbox_2d is on a relative 0-1000 grid;
+    Qwen2.5-VL's in its resized input's pixels. Each detector class maps its own, so reading
+    one convention as the other fails here."""
+    from gaussdet.detect.qwen import QwenDetector, Qwen3Detector, Qwen3OpenAIDetector, QwenOpenAIDetector
+
+    reply = '```json\n[{"bbox_2d": [100, 50, 300, 200]}]\n```'
+    h, w = 480, 640
+    input_hw = smart_resize(h, w)  # (476, 644): what Qwen2.5-VL's processor feeds the model
+    want = {"qwen3": [[64, 24, 192, 96]],  # 0-1000 over the 640x480 image
+            "qwen": [[100 * w / input_hw[1], 50 * h / input_hw[0], 300 * w / input_hw[1], 200 * h / input_hw[0]]]}
+    for cls in (QwenDetector, Qwen3Detector):
+        det = cls.__new__(cls)  # no model: the canned reply stands for generate()
+        det.seed, det.generate = 0, lambda img, t: (reply, input_hw)
+        d, _ = det.detect(np.zeros((h, w, 3), np.uint8), ["mug"], "f")
+        np.testing.assert_allclose(d.boxes, want[cls.NAME], rtol=1e-6)
+    assert not np.allclose(want["qwen3"], want["qwen"], rtol=0.05)  # a mix-up would show
+    for cls, name in ((QwenOpenAIDetector, "qwen"), (Qwen3OpenAIDetector, "qwen3")):  # the endpoint clients alike
+        det = cls(endpoint="http://127.0.0.1:9/v1")
+        det._request = lambda b64, t: reply
+        d, _ = det.detect(np.zeros((h, w, 3), np.uint8), ["mug"], "f")
+        np.testing.assert_allclose(d.boxes, want[name], rtol=1e-6)
+    assert make_detector("qwen3-openai", endpoint="http://127.0.0.1:9/v1").config["model"] == "Qwen/Qwen3-VL-8B-Instruct"
+
+
 @pytest.mark.models
 def test_qwen_tiny_model_real_path():
     pytest.importorskip("transformers")
@@ -67,6 +92,32 @@ def test_qwen_tiny_model_real_path():
     det.generate = lambda img, t: ('```json\n[{"bbox_2d": [0, 0, %d, %d]}]\n```' % input_hw[::-1], input_hw)
     d, _ = det.detect(image(70, 90), ["mug"], "f")
     np.testing.assert_allclose(d.boxes, [[0, 0, 90, 70]], atol=1e-4)
+
+
+@pytest.mark.models
+def test_qwen3_tiny_model_from_a_local_path_end_to_end(tmp_path):
+    """#40: Qwen3-VL through transformers (a tiny random model saved to a folder, the real
+    Qwen3VLProcessor and generate), its 0-1000 boxes mapped to pixels, and a run on a scene
+    with --detector qwen3 writing the usual OUT layout."""
+    pytest.importorskip("transformers")
+    from gaussdet.cli import main
+    from tests.helpers import tiny_synth_scene
+
+    path = tiny_models.tiny_qwen3vl(tmp_path / "qwen3")
+    det = make_detector("qwen3", model=str(path), max_new_tokens=4)
+    reply, input_hw = det.generate(image(70, 90), "the red mug")
+    assert isinstance(reply, str) and input_hw[0] % 32 == 0 and input_hw[1] % 32 == 0
+    det.generate = lambda img, t: ('[{"bbox_2d": [0, 0, 500, 1000]}]', input_hw)  # half the width, the full height
+    d, _ = det.detect(image(70, 90), ["mug"], "f")
+    np.testing.assert_allclose(d.boxes, [[0, 0, 45, 70]], atol=1e-4)
+    sc, gt, ids = tiny_synth_scene(tmp_path, seed=3)
+    out = tmp_path / "out"
+    assert main(["run", str(sc), "--out", str(out), "--labels", ";".join(gt["object_categories"][:2]), "--groups",
+                 str(ids), "--detector", "qwen3", "--model", str(path), "--max-new-tokens", "4", "--model-views", "3",
+                 "--output-views", gt["eval_frames"][0]]) == 0
+    det_file = json.loads((out / "detections" / "labels.json").read_text())
+    assert det_file["info"]["detector"] == "qwen3" and len(det_file["images"]) == 3
+    assert (out / "scores").is_dir() and (out / "masks" / gt["eval_frames"][0]).is_dir()
 
 
 def test_owlv2_tiny_model_from_local_path(tmp_path):

@@ -125,6 +125,44 @@ def tiny_qwen25vl():
     return Qwen2_5_VLForConditionalGeneration(cfg).eval(), proc
 
 
+def tiny_qwen3vl(path=None):
+    """A randomly initialised Qwen3-VL (2 layers, 32-d) with a real Qwen3VLProcessor (16-px
+    patches, merged 2x2); saved to ``path`` when given, so it loads by --model PATH."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+    from transformers import Qwen2VLImageProcessorPil
+
+    specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
+                "<|video_pad|>", "[UNK]"]
+    vocab = {w: i for i, w in enumerate(specials + ["user", "assistant", "\n"] + [f"w{i}" for i in range(40)])}
+    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
+    tk.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token="<|endoftext|>",
+                                  eos_token="<|im_end|>", additional_special_tokens=specials)
+    ids = {s: tok.convert_tokens_to_ids(s) for s in specials}
+    proc = Qwen3VLProcessor(image_processor=Qwen2VLImageProcessorPil(min_pixels=4 * 32 * 32, max_pixels=64 * 32 * 32,
+                                                                     patch_size=16, merge_size=2, temporal_patch_size=2),
+                            tokenizer=tok, video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
+    torch.manual_seed(0)
+    cfg = Qwen3VLConfig(
+        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=8, tie_word_embeddings=True,
+                         rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [2, 1, 1],
+                                          "mrope_interleaved": True},
+                         bos_token_id=ids["<|im_start|>"], eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"]),
+        vision_config=dict(depth=2, hidden_size=32, intermediate_size=32, num_heads=4, out_hidden_size=32, patch_size=16,
+                           spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=64,
+                           deepstack_visual_indexes=[1]),
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    model = Qwen3VLForConditionalGeneration(cfg).eval()
+    if path is not None:
+        model.save_pretrained(path)
+        proc.save_pretrained(path)
+        return Path(path)
+    return model, proc
+
+
 def _video_processor():
     """The Qwen video processor needs torchvision, which cannot sit beside the CPU torch
     wheel here; images never use it, so None is passed when it cannot be built."""
