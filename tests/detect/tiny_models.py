@@ -87,9 +87,7 @@ CHAT_TEMPLATE = (
 
 
 def tiny_qwen25vl():
-    from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import (
-        PreTrainedTokenizerFast,
         Qwen2_5_VLConfig,
         Qwen2_5_VLForConditionalGeneration,
         Qwen2_5_VLProcessor,
@@ -100,24 +98,13 @@ def tiny_qwen25vl():
     except ImportError:
         from transformers import Qwen2VLImageProcessor
 
-    specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
-                "<|video_pad|>", "[UNK]"]
-    words = specials + ["user", "assistant", "\n"] + [f"w{i}" for i in range(40)]
-    vocab = {w: i for i, w in enumerate(words)}
-    tk = Tokenizer(models.WordLevel(vocab, unk_token="[UNK]"))
-    tk.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
-    tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token="<|endoftext|>",
-                                  eos_token="<|im_end|>", additional_special_tokens=specials)
-    ids = {s: tok.convert_tokens_to_ids(s) for s in specials}
-    proc = Qwen2_5_VLProcessor(image_processor=Qwen2VLImageProcessor(min_pixels=4 * 28 * 28, max_pixels=64 * 28 * 28,
-                                                                     patch_size=14, merge_size=2, temporal_patch_size=2),
-                               tokenizer=tok, video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
+    tok, vocab, ids = _qwen_tokenizer()
+    proc = Qwen2_5_VLProcessor(image_processor=_qwen_images(Qwen2VLImageProcessor, 14), tokenizer=tok,
+                               video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
     torch.manual_seed(0)
     cfg = Qwen2_5_VLConfig(
-        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
-                         num_attention_heads=4, num_key_value_heads=2, tie_word_embeddings=True,
-                         rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [2, 1, 1]},
-                         bos_token_id=ids["<|im_start|>"], eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"]),
+        text_config=_qwen_text(vocab, ids, rope_parameters={"rope_type": "default", "rope_theta": 1e4,
+                                                            "mrope_section": [2, 1, 1]}),
         vision_config=dict(depth=2, hidden_size=32, intermediate_size=32, num_heads=4, out_hidden_size=32, patch_size=14,
                            spatial_merge_size=2, temporal_patch_size=2, window_size=112, fullatt_block_indexes=[1]),
         image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
@@ -125,12 +112,10 @@ def tiny_qwen25vl():
     return Qwen2_5_VLForConditionalGeneration(cfg).eval(), proc
 
 
-def tiny_qwen3vl(path=None):
-    """A randomly initialised Qwen3-VL (2 layers, 32-d) with a real Qwen3VLProcessor (16-px
-    patches, merged 2x2); saved to ``path`` when given, so it loads by --model PATH."""
+def _qwen_tokenizer():
+    """A word-level tokenizer with Qwen-VL's special tokens: (tokenizer, vocab, special ids)."""
     from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
-    from transformers import Qwen2VLImageProcessorPil
+    from transformers import PreTrainedTokenizerFast
 
     specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>", "<|image_pad|>",
                 "<|video_pad|>", "[UNK]"]
@@ -139,17 +124,34 @@ def tiny_qwen3vl(path=None):
     tk.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
     tok = PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token="<|endoftext|>",
                                   eos_token="<|im_end|>", additional_special_tokens=specials)
-    ids = {s: tok.convert_tokens_to_ids(s) for s in specials}
-    proc = Qwen3VLProcessor(image_processor=Qwen2VLImageProcessorPil(min_pixels=4 * 32 * 32, max_pixels=64 * 32 * 32,
-                                                                     patch_size=16, merge_size=2, temporal_patch_size=2),
-                            tokenizer=tok, video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
+    return tok, vocab, {t: tok.convert_tokens_to_ids(t) for t in specials}
+
+
+def _qwen_images(cls, patch: int):
+    """A Qwen-VL image processor at a few hundred pixels: 2x2-merged patches of ``patch`` px."""
+    f = 2 * patch
+    return cls(min_pixels=4 * f * f, max_pixels=64 * f * f, patch_size=patch, merge_size=2, temporal_patch_size=2)
+
+
+def _qwen_text(vocab: dict, ids: dict, **extra) -> dict:
+    """A 2-layer, 32-d Qwen text config over ``vocab``."""
+    return dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_attention_heads=4,
+                num_key_value_heads=2, tie_word_embeddings=True, bos_token_id=ids["<|im_start|>"],
+                eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"], **extra)
+
+
+def tiny_qwen3vl(path=None):
+    """A randomly initialised Qwen3-VL (2 layers, 32-d) with a real Qwen3VLProcessor (16-px
+    patches, merged 2x2); saved to ``path`` when given, so it loads by --model PATH."""
+    from transformers import Qwen2VLImageProcessorPil, Qwen3VLConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+
+    tok, vocab, ids = _qwen_tokenizer()
+    proc = Qwen3VLProcessor(image_processor=_qwen_images(Qwen2VLImageProcessorPil, 16), tokenizer=tok,
+                            video_processor=_video_processor(), chat_template=CHAT_TEMPLATE)
     torch.manual_seed(0)
     cfg = Qwen3VLConfig(
-        text_config=dict(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
-                         num_attention_heads=4, num_key_value_heads=2, head_dim=8, tie_word_embeddings=True,
-                         rope_parameters={"rope_type": "default", "rope_theta": 1e4, "mrope_section": [2, 1, 1],
-                                          "mrope_interleaved": True},
-                         bos_token_id=ids["<|im_start|>"], eos_token_id=ids["<|im_end|>"], pad_token_id=ids["<|endoftext|>"]),
+        text_config=_qwen_text(vocab, ids, head_dim=8, rope_parameters={
+            "rope_type": "default", "rope_theta": 1e4, "mrope_section": [2, 1, 1], "mrope_interleaved": True}),
         vision_config=dict(depth=2, hidden_size=32, intermediate_size=32, num_heads=4, out_hidden_size=32, patch_size=16,
                            spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=64,
                            deepstack_visual_indexes=[1]),
