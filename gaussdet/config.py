@@ -31,7 +31,7 @@ import typing
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from gaussdet.detect.registry import check_detector_name
+from gaussdet.detect.registry import ENDPOINT_DETECTORS, check_detector_name
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.grouping.build import GroupingConfig
 from gaussdet.io.scene import SceneConfig
@@ -109,7 +109,7 @@ class DetectorConfig:
         keys = ("model", "endpoint", "threshold", "text_threshold", "nms_iou", "device", "concurrency",
                 "max_new_tokens")
         opts = {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
-        if self.name in ("qwen-openai", "qwen3-openai"):  # the endpoint clients
+        if self.name in ENDPOINT_DETECTORS:
             opts.update(timeout=self.timeout, retries=self.retries)
             key = self.api_key or os.environ.get(API_KEY_ENV)
             if key:

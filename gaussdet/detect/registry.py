@@ -24,6 +24,10 @@ DETECTORS: dict[str, tuple[str, str]] = {
 }
 
 
+# The clients of an OpenAI-compatible server: cheap to build, bounded requests, an API key.
+ENDPOINT_DETECTORS = ("qwen-openai", "qwen3-openai")
+
+
 def available_detectors() -> list[str]:
     return sorted(DETECTORS)
 

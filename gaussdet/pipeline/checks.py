@@ -14,6 +14,7 @@ from pathlib import Path
 from gaussdet.config import DetectorConfig, RunConfig
 from gaussdet.detect import Detector
 from gaussdet.detect.base import dropped_reasons
+from gaussdet.detect.registry import ENDPOINT_DETECTORS
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import Detections, read_coco
 from gaussdet.io.scene import Scene
@@ -21,7 +22,7 @@ from gaussdet.sources import build_detector, check_mask_source
 from gaussdet.utils.log import Messages
 
 KINDS = ("labels", "referring")
-CHEAP_DETECTORS = ("simulated", "qwen-openai", "qwen3-openai")  # built to check prompts before any work
+CHEAP_DETECTORS = ("simulated", *ENDPOINT_DETECTORS)  # built to check prompts before any work
 
 
 def prompts_of(config: RunConfig, kind: str) -> tuple[str, ...]:
@@ -60,6 +61,13 @@ class GivenDetections:
         if uncovered:
             raise GaussDetError(f"the detection file has no image for view '{uncovered[0]}' "
                                 f"({len(uncovered)} of {len(cameras)} model views missing)", self.path(kind))
+
+    def check_covers(self, config: RunConfig, cameras) -> None:
+        """Every detection file the run asks prompts of covers every one of ``cameras``."""
+        for kind in KINDS:
+            det = self.get(kind) if prompts_of(config, kind) else None
+            if det is not None:
+                self.check_coverage(kind, det, cameras)
 
 
 def check_sources(config: RunConfig) -> None:
@@ -116,10 +124,7 @@ def check_generated(config: RunConfig, scene: Scene, given: GivenDetections) -> 
     """The checks that need the cameras generated for a scene without them."""
     _check_view_names(config, scene)
     if config.detect_budget is None:
-        for kind in KINDS:
-            det = given.get(kind) if prompts_of(config, kind) else None
-            if det is not None:
-                given.check_coverage(kind, det, scene.cameras)
+        given.check_covers(config, scene.cameras)
 
 
 def _check_view_names(c: RunConfig, scene: Scene) -> None:

@@ -166,10 +166,7 @@ class ViewsStage:
                 self.msg.info(f"mask views: {nm}; detector views: {nd} (the "
                               f"{'detector' if nd < nm else 'mask source'}'s are among the other's)")
         if self.config.detect_budget is not None:  # else checked before the views stage
-            for kind in KINDS:  # a budget's views, all of them or not: their detections must be there
-                det = self.given.get(kind) if prompts_of(self.config, kind) else None
-                if det is not None:
-                    self.given.check_coverage(kind, det, detect.cameras)
+            self.given.check_covers(self.config, detect.cameras)  # a budget's views, all of them or not
             if self.config.detector.name and self.config.detector.name not in ("simulated",):
                 detect.check_images()
         return model, masks, detect

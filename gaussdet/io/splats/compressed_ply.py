@@ -31,9 +31,10 @@ _PACKED = ("packed_position", "packed_rotation", "packed_scale", "packed_color")
 def read(path: str | os.PathLike) -> GaussianModel:
     """Gaussians from a compressed PLY (SH degree 0-3)."""
     path = Path(path)
-    n = check(path)
+    header = _header(path)
+    n = check(path, header)
     try:
-        d = gsply.plyread(path) if _in_order(path) else gsply.decompress_from_bytes(_reordered(path))
+        d = gsply.plyread(path) if _in_order(header) else gsply.decompress_from_bytes(_reordered(path, header))
     except Exception as e:  # gsply raises ValueError, struct.error, IndexError... on bad data
         raise GaussDetError(f"unreadable compressed PLY ({type(e).__name__}: {e})", path) from None
     if len(d.means) != n:
@@ -47,9 +48,10 @@ def read(path: str | os.PathLike) -> GaussianModel:
     return model(d.means, d.scales, d.quats, op, sh)
 
 
-def check(path: Path) -> int:
-    """Validate the header and the file size; the vertex count."""
-    header, elements = _header(path)
+def check(path: Path, parsed=None) -> int:
+    """Validate the header and the file size; the vertex count. ``parsed``: what
+    :func:`_header` already read of the file."""
+    header, elements = parsed or _header(path)
     names = {e[0]: e for e in elements}
     if "vertex" not in names or "chunk" not in names:
         raise GaussDetError("not a compressed PLY (needs 'chunk' and 'vertex' elements)", path)
@@ -75,15 +77,15 @@ def check(path: Path) -> int:
 _ORDER = ("chunk", "vertex", "sh")  # the order PlayCanvas writes, which gsply's decoder reads by position
 
 
-def _in_order(path: Path) -> bool:
-    names = [e[0] for e in _header(path)[1]]
+def _in_order(parsed) -> bool:
+    names = [e[0] for e in parsed[1]]
     return names == [e for e in _ORDER if e in names]
 
 
-def _reordered(path: Path) -> bytes:
+def _reordered(path: Path, parsed) -> bytes:
     """The file with its elements in PlayCanvas's order (a PLY may list them in any order:
-    they are read by name)."""
-    start, elements = _header(path)
+    they are read by name). ``parsed``: its :func:`_header`."""
+    start, elements = parsed
     data = path.read_bytes()
     blocks, at = {}, start
     for name, count, props in elements:
