@@ -131,7 +131,7 @@ def view_weights(st, cameras, min_weight: float = 1e-3, progress: bool = True) -
     for cam in tqdm(cameras, desc="grouping: view weights", unit="view", disable=not progress):
         vm, K = camera_tensors(cam)
         W = pixel_weights(st.means, st.quats, st.scales, st.opacities, vm, K, cam.width, cam.height,
-                          min_weight=min_weight)
+                          min_weight=min_weight, near_plane=st.near_plane)
         out.append(ViewWeights(W, centre_pixels(cam, means)))
     return out
 

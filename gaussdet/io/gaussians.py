@@ -28,6 +28,9 @@ SH_C0 = 0.28209479177387814
 # +-inf logit) the logit is clamped here, as splat-transform does
 OPACITY_EPS = 1e-6
 MAX_OPACITY_LOGIT = float(np.log((1 - OPACITY_EPS) / OPACITY_EPS))
+# A log scale past this is infinite once activated in float32 (e^88.7); trained scenes stay
+# below +10, so such a value is damage, refused with the NaN and Inf ones.
+MAX_LOG_SCALE = 80.0
 # f_rest count -> SH degree (3 channels * ((d+1)^2 - 1) coefficients)
 _REST_TO_DEGREE = {0: 0, 9: 1, 24: 2, 45: 3}
 _CORE = ["x", "y", "z", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -160,14 +163,15 @@ class GaussianModel:
         if not bad.any():
             return self
         if not drop_invalid:
-            raise GaussDetError(f"{int(bad.sum())} of {len(self)} {what} have NaN or Inf values (use --drop-invalid "
-                                f"to drop them)", path)
+            raise GaussDetError(f"{int(bad.sum())} of {len(self)} {what} have NaN or Inf values, or a log scale "
+                                f"above {MAX_LOG_SCALE:g} (use --drop-invalid to drop them)", path)
         return self.subset(~bad)
 
     def invalid_mask(self) -> np.ndarray:
-        """[N] bool, True where any stored value is NaN or Inf."""
+        """[N] bool, True where any stored value is NaN or Inf, or a log scale would be
+        infinite once activated (above :data:`MAX_LOG_SCALE`)."""
         bad = ~np.isfinite(self.means).all(1)
-        bad |= ~np.isfinite(self.log_scales).all(1)
+        bad |= ~(np.isfinite(self.log_scales) & (self.log_scales <= MAX_LOG_SCALE)).all(1)
         bad |= ~np.isfinite(self.quats_raw).all(1)
         bad |= ~np.isfinite(self.opacity_logits)
         bad |= ~np.isfinite(self.sh.reshape(len(self), -1)).all(1)

@@ -14,15 +14,24 @@ from gaussdet.render._project import sh_to_color
 from gaussdet.render.rasterize import RenderOutput, pixel_weights, rasterize
 
 
+# The renderer's near plane (INRIA's and gsplat's 0.01) in scene units; a scene less than
+# NEAR_SHARE^-1 units across gets that share of its size instead, so a scene a few
+# millimetres across is not culled whole (the views stage frames it that close).
+NEAR_PLANE = 0.01
+NEAR_SHARE = 0.01
+
+
 @dataclass
 class SceneTensors:
-    """Activated Gaussian parameters as tensors, converted once for many views."""
+    """Activated Gaussian parameters as tensors, converted once for many views, and the
+    scene's near plane (:func:`scene_near_plane`), which every render of it uses."""
 
     means: Tensor
     quats: Tensor
     scales: Tensor
     opacities: Tensor
     sh: Tensor
+    near_plane: float = NEAR_PLANE
 
     def __len__(self) -> int:
         return self.means.shape[0]
@@ -30,7 +39,19 @@ class SceneTensors:
 
 def scene_tensors(g: GaussianModel, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> SceneTensors:
     f = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)  # noqa: E731
-    return SceneTensors(f(g.means), f(g.quats), f(g.scales), f(g.opacities), f(g.sh))
+    return SceneTensors(f(g.means), f(g.quats), f(g.scales), f(g.opacities), f(g.sh), scene_near_plane(g.means))
+
+
+def scene_near_plane(means: np.ndarray) -> float:
+    """The near plane of a scene whose centres are ``means`` [N, 3]: :data:`NEAR_PLANE`, or
+    :data:`NEAR_SHARE` of the scene's size (the diagonal of its 1-99 percentile box, so a
+    few strays do not decide) when that is smaller."""
+    m = np.asarray(means, np.float64)
+    m = m[np.isfinite(m).all(1)]
+    if len(m) == 0:
+        return NEAR_PLANE
+    size = float(np.linalg.norm(np.percentile(m, 99, axis=0) - np.percentile(m, 1, axis=0)))
+    return min(NEAR_PLANE, NEAR_SHARE * size) if size > 0 else NEAR_PLANE
 
 
 def camera_tensors(cam: Camera, dtype=torch.float32, device="cpu") -> tuple[Tensor, Tensor]:
@@ -56,6 +77,7 @@ def render_view(
     else:
         colors = features
     bg = None if background is None else torch.tensor(background, dtype=st.means.dtype, device=st.means.device)
+    kwargs.setdefault("near_plane", st.near_plane)
     return rasterize(
         st.means, st.quats, st.scales, st.opacities, colors, vm, K, cam.width, cam.height,
         background=bg, render_depth=render_depth, **kwargs,
@@ -83,6 +105,7 @@ def render_label_map(
         label map [H, W] int64 and its weight [H, W].
     """
     vm, K = camera_tensors(cam, scene.means.dtype, scene.means.device)
+    kwargs.setdefault("near_plane", scene.near_plane)
     lab = labels.long()
     if num_labels <= 64:
         # Few labels: composite one-hot features (cheap, D = num_labels channels).

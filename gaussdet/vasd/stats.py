@@ -139,7 +139,8 @@ def compute_levels_view_stats(st, cameras, levels: dict[str, np.ndarray], cfg: V
         for level, out in outs.items():
             if not cfg.occlusion_aware:
                 cands = _candidates(cam, isolated_group_weights(st.means, st.quats, st.scales, st.opacities, gts[level],
-                                                                vm, K, cam.width, cam.height, min_weight=thr), opaque, thr)
+                                                                vm, K, cam.width, cam.height, min_weight=thr,
+                                                                near_plane=st.near_plane), opaque, thr)
             _add_view(out, v, cam, cands, sizes[level])
     return outs
 
@@ -151,9 +152,10 @@ def _scene_significance(st, one, vm, K, cam, threshold: float):
     Gaussian in one group (``one``: [N] zeros), which skips the deep rows a plain render
     composites."""
     if st.means.is_cuda:
-        return rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height)
+        return rasterize(st.means, st.quats, st.scales, st.opacities, None, vm, K, cam.width, cam.height,
+                         near_plane=st.near_plane)
     return isolated_group_weights(st.means, st.quats, st.scales, st.opacities, one, vm, K, cam.width, cam.height,
-                                  min_weight=threshold)
+                                  min_weight=threshold, near_plane=st.near_plane)
 
 
 def _candidates(cam, r, opaque: np.ndarray, threshold: float):

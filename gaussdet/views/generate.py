@@ -262,7 +262,7 @@ def candidate_cameras(framing: Framing, config: GenerateConfig = GenerateConfig(
     up, c = framing.up, framing.centre
     e1, e2 = _basis(up)
     extent = float(np.linalg.norm(framing.bulk_hi - framing.bulk_lo))
-    d_min = max(1e-3, 1e-3 * extent)
+    d_min = 1e-3 * extent if extent > 0 else 1e-3  # scale-free: a scene millimetres across is framed too
     # denser rings when many views are kept: the coverage choice needs candidates to leave
     k = int(min(4, max(1, math.ceil(1.5 * config.count / sum(n for _, n in RINGS)))))
     distances = (1.0, CLOSE) if framing.flatness >= FLAT else (1.0,)

@@ -94,7 +94,7 @@ def test_nan_gaussians_reported_and_dropped_on_request(tmp_path):
     m.opacity_logits[7] = np.inf  # fully opaque, as some converters write it: clamped, kept (#42)
     m.opacity_logits[9] = -np.inf  # fully transparent: the same
     write_ply(tmp_path / "n.ply", m)
-    with pytest.raises(GaussDetError, match="2 of 20 Gaussians have NaN or Inf"):
+    with pytest.raises(GaussDetError, match="2 of 20 Gaussians have NaN or Inf values, or a log scale"):
         read_ply(tmp_path / "n.ply")
     kept = read_ply(tmp_path / "n.ply", drop_invalid=True)
     assert len(kept) == 18

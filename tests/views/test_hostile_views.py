@@ -9,6 +9,7 @@ import pytest
 from gaussdet.cli import main
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.io.splats import write_gaussians
+from gaussdet.render.view import NEAR_PLANE, scene_near_plane
 from gaussdet.views.generate import frame_scene
 from tests.helpers import tiny_synth_scene
 
@@ -20,9 +21,9 @@ def _error_line(err: str) -> str:
     return lines[0]
 
 
-def _cloud(path, n, opacity_logit=4.0, seed=0):
-    m = np.random.default_rng(seed).uniform(-1, 1, (n, 3)).astype(np.float32)
-    g = GaussianModel(m, np.full((n, 3), -4.0, np.float32), np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+def _cloud(path, n, opacity_logit=4.0, seed=0, size=1.0):
+    m = (np.random.default_rng(seed).uniform(-1, 1, (n, 3)) * size).astype(np.float32)
+    g = GaussianModel(m, np.full((n, 3), -4.0 + np.log(size), np.float32), np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
                       np.full(n, opacity_logit, np.float32), np.zeros((n, 1, 3), np.float32))
     return write_gaussians(path, g)
 
@@ -44,6 +45,21 @@ def test_views_and_info_on_a_sparse_cloud_and_a_transparent_one(tmp_path, capsys
     assert main(["views", str(clear), "--out", str(tmp_path / "w")]) == 2
     err = _error_line(capsys.readouterr().err)
     assert str(clear) in err and "no Gaussian is opaque" in err
+
+
+def test_a_scene_millimetres_across_gets_the_views_it_would_at_unit_scale(tmp_path):
+    """#42: the near plane (1 cm) and the nearest camera distance scale with the scene, so a
+    cloud 2 mm across is seen as the same cloud 2 units across is."""
+    seen = {}
+    for size in (1.0, 1e-3):
+        ply = _cloud(tmp_path / f"c{size}.ply", 2000, size=size)
+        assert main(["views", str(ply), "--out", str(tmp_path / f"v{size}"), "--count", "6", "--size", "64", "48"]) == 0
+        seen[size] = json.loads((tmp_path / f"v{size}" / "views.json").read_text())["coverage"]
+    assert seen[1e-3]["seen_by_candidates"] >= 0.95 * seen[1.0]["seen_by_candidates"] > 0
+    assert abs(seen[1e-3]["chosen_seen_ge1"] - seen[1.0]["chosen_seen_ge1"]) < 0.05
+    m = np.random.default_rng(0).uniform(-1, 1, (500, 3))
+    assert scene_near_plane(m) == NEAR_PLANE and scene_near_plane(m * 1e-3) == pytest.approx(0.01 * 0.98 * 2e-3 * 3**0.5,
+                                                                                                rel=0.05)
 
 
 def test_views_out_that_is_a_file_is_refused_before_any_render(tmp_path, capsys):

@@ -24,6 +24,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.io.gaussians import GaussianModel, read_ply, write_ply
 from gaussdet.io.splats import compressed_ply, ksplat, sog, splat, spz
@@ -117,7 +119,8 @@ def read_gaussians(path: str | os.PathLike, drop_invalid: bool = False, format: 
         return read_ply(path, drop_invalid=drop_invalid)
     reader = {"compressed-ply": compressed_ply.read, "sog": sog.read, "spz": spz.read,
               "splat": splat.read, "ksplat": ksplat.read}[fmt]
-    return reader(path).checked(path, drop_invalid)
+    with np.errstate(all="ignore"):  # damaged values are judged by checked(), in one line
+        return reader(path).checked(path, drop_invalid)
 
 
 def format_for_path(path: str | os.PathLike) -> str:
