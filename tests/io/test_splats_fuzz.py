@@ -4,8 +4,9 @@ header field of SPZ and .ksplat set to edge values, every value of a SOG's meta.
 replaced by each JSON type, and garbage or truncated SOG textures.
 
 Each file must either decode to finite Gaussians or be refused with one GaussDetError naming
-it; never any other exception, never above 15 s, and never more than 64 MB of traced memory
-(the fixtures decode to under 8 MB: a decode past that is one its header did not justify).
+it; never any other exception or warning, never above 15 s, and never above twice the traced
+memory (plus 1 MB) of the fixture's own decode: no mutant's header justifies more, since one
+that claims more than its payload holds is refused before allocating.
 """
 
 import gzip
@@ -27,7 +28,7 @@ FIXTURES = ["donut.compressed.ply", "garden.compressed.ply", "donut.sog", "donut
             "garden.l1.ksplat", "garden.l2.ksplat", "donut_sub.ply"]
 EDGE_U32 = (0, 1, 2, 255, 0x7FFFFFFF, 0xFFFFFFFF)
 JSON_VALUES = (0, -1, 2**40, 1e308, 0.5, "x", None, True, [], {}, [0] * 3, {"x": 1})
-MAX_SECONDS, MAX_TRACED = 15.0, 64 << 20
+MAX_SECONDS = 15.0
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")  # a warning before the one line is noise
 
 
@@ -168,6 +169,10 @@ def _mutants(name: str):
 @pytest.mark.parametrize("name", FIXTURES)
 def test_hostile_sweep(tmp_path, name):
     suffix = "." + name.split(".", 1)[1].split(".", 1)[-1] if name.count(".") > 1 else "." + name.split(".")[-1]
+    tracemalloc.start()
+    read_gaussians(SPLATS / name)
+    max_traced = 2 * tracemalloc.get_traced_memory()[1] + (1 << 20)
+    tracemalloc.stop()
     bad, counts = [], {"decoded": 0, "refused": 0}
     for i, (what, data) in enumerate(_mutants(name)):
         path = tmp_path / f"m{i}{'.compressed.ply' if 'compressed' in name else suffix}"
@@ -190,7 +195,7 @@ def test_hostile_sweep(tmp_path, name):
             seconds = time.perf_counter() - t
             peak = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
-        if seconds > MAX_SECONDS or peak > MAX_TRACED:
+        if seconds > MAX_SECONDS or peak > max_traced:
             bad.append(f"{what}: {seconds:.1f} s, {peak / 2**20:.0f} MB traced")
         path.unlink()
     assert counts["refused"] > 0, counts  # the sweep reaches the checks
