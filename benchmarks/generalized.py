@@ -5,8 +5,9 @@ prompt as a detector would: false boxes for absent ones, ``AbsentNoise``), then 
 variant answers the scene's categories (LeRF-OVS), its one-target sentences (Ref-LeRF) and
 its zero- and multi-target queries (gt/scene.json ``generalized``, scored as GRES:
 ``gaussdet.eval.generalized``). Variants: the defaults, the paper's setting (its rule: the
-0.5 threshold alone) and the defaults with the presence threshold at each value of
-``--presence``. Per variant: LeRF-OVS, Ref-LeRF, gIoU / N-acc / T-acc, the share of absent
+0.5 threshold alone), the defaults with the presence threshold at each value of
+``--presence``, and each ``--variants`` (default ``no-count-objects``: a sentence keeps
+every object it selects, not as many as it names). Per variant: LeRF-OVS, Ref-LeRF, gIoU / N-acc / T-acc, the share of absent
 queries answered "not here" and of present queries (categories, sentences, multi-target)
 wrongly answered so: a text's 3D answer empty, or, for a view-dependent sentence (answered in
 each view from its near views), its mask empty in every evaluation frame. Prints one JSON
@@ -89,11 +90,14 @@ def main() -> None:
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--presence", default="0.7,0.85,1.0", help="presence thresholds to try on the defaults")
+    ap.add_argument("--variants", default="no-count-objects",
+                    help="more variants of gaussdet.eval.ablations to answer (comma-separated; '' for none)")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
     args = ap.parse_args()
     torch.set_num_threads(2)
     seeds = [int(s) for s in args.seeds.split(",")]
-    variants = ["gaussdet", "paper"] + [f"presence-{v}" for v in args.presence.split(",")]
+    variants = (["gaussdet", "paper"] + [f"presence-{v}" for v in args.presence.split(",") if v]
+                + [v for v in args.variants.split(",") if v])
     per_seed = {}
     for seed in seeds:
         root = Path(args.keep) / f"{args.preset}_{seed}" if args.keep else Path(tempfile.mkdtemp())

@@ -202,7 +202,8 @@ class RunConfig:
     def chosen(self, paper: bool = False, *, vote_candidates: int | None = None, occlusion_aware: bool | None = None,
                repair: bool | None = None, repair_coherence: float | None = None, referring_prior: str | None = None,
                view_neighbors: int | None = None, view_transfer: bool | None = None,
-               label_maps: str | None = None, presence_threshold: float | None = None) -> "RunConfig":
+               label_maps: str | None = None, presence_threshold: float | None = None,
+               count_objects: bool | None = None) -> "RunConfig":
         """This config under the paper's preset when ``paper`` (:meth:`paper`), then each
         explicit choice that is not None over it: an explicit choice beats the preset.
         The bbox baseline assigns whole groups, so it never repairs them."""
@@ -228,6 +229,8 @@ class RunConfig:
             q = replace(q, view_transfer=view_transfer)
         if presence_threshold is not None:
             q = replace(q, presence_threshold=presence_threshold)
+        if count_objects is not None:
+            q = replace(q, count_objects=count_objects)
         return replace(cfg, grouping=g, vasd=v, query=q)
 
     def with_scene(self, scene: SceneConfig | None) -> "RunConfig":
@@ -270,6 +273,9 @@ class RunConfig:
             if isinstance(d.get("query"), dict):
                 # written before view-dependent votes were carried by rank: keep what it ran
                 d["query"] = {"view_transfer": False, **d["query"]}
+            if isinstance(d.get("query"), dict):
+                # written before a sentence kept as many objects as it names: keep what it ran
+                d["query"] = {"count_objects": False, **d["query"]}
             if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
                 if isinstance(d.get("vasd"), dict):
                     d["vasd"] = {"repair": None, **d["vasd"]}

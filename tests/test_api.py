@@ -134,6 +134,9 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     assert p.preset == "paper" and not p.vasd.occlusion_aware and p.vasd.repair is None
     assert p.query.referring_prior == "off" and p.query.view_neighbors == 0 and not p.query.view_transfer
     assert not run_config(build_parser().parse_args([*base, "--no-view-transfer"])).query.view_transfer
+    assert d.query.count_objects and not p.query.count_objects
+    assert not run_config(build_parser().parse_args([*base, "--no-count-objects"])).query.count_objects
+    assert run_config(build_parser().parse_args([*base, "--paper", "--count-objects"])).query.count_objects
     assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds
     assert d.grouping.cluster.vote_candidates == 2 and p.grouping.cluster.vote_candidates == 1
     assert d.grouping.file_tag == "" and p.grouping.file_tag == "_nearest"
@@ -167,11 +170,12 @@ def test_a_run_json_from_before_the_view_transfer_keeps_what_it_ran(tmp_path):
     from gaussdet.config import RunConfig
 
     d = RunConfig(labels=("a",)).to_dict()
-    assert d["query"]["view_transfer"] is True
-    del d["query"]["view_transfer"]
+    assert d["query"]["view_transfer"] is True and d["query"]["count_objects"] is True
+    del d["query"]["view_transfer"], d["query"]["count_objects"]
     (tmp_path / "run.json").write_text(json.dumps(d))
     c = RunConfig.load(tmp_path / "run.json")
     assert not c.query.view_transfer and c.query.view_neighbors == 12
+    assert not c.query.count_objects  # nor from before a sentence kept as many objects as it names
 
 
 def test_a_run_json_from_before_the_left_out_views_fed_grouping_keeps_what_it_ran(tmp_path):

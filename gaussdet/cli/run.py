@@ -94,6 +94,10 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="a text is answered 'not here' when no Gaussian's score reaches this (its groups' label share "
                         "over their largest share, background included; default: the measured operating point, "
                         "docs/benchmarks.md; --paper: 0.5, the selection threshold alone)")
+    p.add_argument("--count-objects", action=argparse.BooleanOptionalAction, default=None,
+                   help="a sentence that names one object ('the red mug') or n ('the two mugs') selects at most that "
+                        "many, the connected parts of its selection with the most score; 'all the mugs' and plurals "
+                        "select every one (default: on; off with --paper)")
     p.add_argument("--label-maps", choices=["boxes", "masks"],
                    help="what a detection paints into its view's label map: its instance mask where the detector gives "
                         "one (SAM 3, a COCO file with segmentation) or always its box (default: boxes; masks did not "
@@ -133,7 +137,7 @@ def run_config(args) -> RunConfig:
                       repair=args.repair, repair_coherence=args.repair_coherence,
                       referring_prior=args.referring_prior, view_neighbors=args.view_neighbors,
                       view_transfer=args.view_transfer, label_maps=args.label_maps,
-                      presence_threshold=args.presence_threshold)
+                      presence_threshold=args.presence_threshold, count_objects=args.count_objects)
 
 
 def cmd_run(args) -> int:

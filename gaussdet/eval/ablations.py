@@ -11,11 +11,13 @@ k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filte
 each choice beyond the paper alone on top of it: ``votes`` (the masks choose between a
 Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate`` /
 ``prior-soft``, ``views-<M>``, ``label-masks`` (label maps paint the detections'
-instance masks where a mask detector gives them).
+instance masks where a mask detector gives them), ``count-objects`` (a sentence keeps as
+many objects as it names).
 
 Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
-``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-transfer`` (view-dependent votes from the near
-views as they are, not carried by rank; ``transfer`` turns it back on in a run that had it off). ``a+b``: both, in turn.
+``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-count-objects``,
+``no-transfer`` (view-dependent votes from the near views as they are, not carried by rank;
+``transfer`` turns it back on in a run that had it off). ``a+b``: both, in turn.
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -42,7 +44,7 @@ FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
                       "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
 PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
-                   "repair", "prior-", "views-", "label-masks")
+                   "repair", "prior-", "views-", "label-masks", "count-objects")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).
 LABEL_MAP_VARIANTS = ("gaussdet", "paper", "label-masks", "gaussdet+label-masks")
 
@@ -98,6 +100,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, view_neighbors=0))
     if name in ("label-masks", "no-label-masks"):
         return replace(cfg, vasd=replace(v, label_maps="masks" if name == "label-masks" else "boxes"))
+    if name in ("count-objects", "no-count-objects"):
+        return replace(cfg, query=replace(q, count_objects=name == "count-objects"))
     if name == "transfer":
         return replace(cfg, query=replace(q, view_transfer=True))
     if name == "no-transfer":

@@ -15,6 +15,7 @@ from gaussdet.io.cameras import Camera
 from gaussdet.io.detections import Detections
 from gaussdet.query.referring import head_category, view_dependent, viewer_axis
 from gaussdet.query.score import QueryResult, category_prior, score_query
+from gaussdet.query.targets import parse_targets
 from gaussdet.query.viewpoint import group_centres, transfer_votes, view_order
 from gaussdet.store import digest
 from gaussdet.vasd.repair import gaussian_votes
@@ -50,14 +51,17 @@ class Answers:
         spreads over the objects it names from different views, and each view's answer
         (:meth:`view_answer`) rests on a dozen views, too few to judge presence (measured:
         applying it there cost Ref-LeRF 0.016 at the threshold absent sentences need);
-        ``presence``: None decides so, a bool forces."""
+        ``presence``: None decides so, a bool forces. A sentence keeps as many objects as
+        it names (``config.query.count_objects``: :func:`~gaussdet.query.targets.parse_targets`)."""
         qcfg = self.config.query
         dists = {lv: v.distribution(qcfg.topk) for lv, v in vasds.items()}
-        index = self.neighbor_index() if qcfg.bilateral else None
+        labels = self.config.labels
+        objects = parse_targets(text, labels).count if qcfg.count_objects and text not in labels else None
+        index = self.neighbor_index() if qcfg.bilateral or objects is not None else None
         levels = {lv: s.group_ids for lv, s in self.vasd_stats().items()}
         if presence is None:
             presence = not self.is_view_dependent(text)
-        return score_query(text, levels, dists, col, index, qcfg, prior, presence=presence)
+        return score_query(text, levels, dists, col, index, qcfg, prior, presence=presence, objects=objects)
 
     def answer(self, text: str) -> QueryResult:
         """Any text: a label from the label space, a sentence the run detected, or a new

@@ -11,6 +11,10 @@
    w_ij = exp(-|x_i - x_j|^2 / 2 s_s^2) exp(-(s_i - s_j)^2 / 2 s_r^2), normalised;
    s_s defaults to ``sigma_spatial_scale`` times the scene's median 16-NN distance.
 5. The selection is the filtered map >= ``select_threshold``.
+6. Beyond the paper: a sentence that names one object (or n: "the two mugs") keeps that
+   many objects of the selection, its connected parts (Gaussians within twice the
+   scene's 16-NN distance of each other) with the largest score sums
+   (``count_objects``; :mod:`gaussdet.query.targets` reads the count).
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from gaussdet.errors import ConfigError
 from gaussdet.query.knn import NeighborIndex
@@ -45,12 +51,16 @@ class QueryConfig:
     # ... with each near view's votes carried to the output view by the rank of the group
     # it names among the head category's (query/viewpoint.py; beyond the paper).
     view_transfer: bool = True
-    # "Not here" (beyond the paper): a text is answered with nothing when no Gaussian's
-    # score (its groups' label share over their largest share, background included,
-    # averaged over levels) reaches presence_threshold: some group must hold the text as
-    # its dominant label, background included. The paper's rule is the selection
-    # threshold alone (0.5). Chosen on the simulated benchmark (docs/benchmarks.md).
+    # "Not here" (beyond the paper): a text is answered with nothing when no group, at any
+    # level, scores presence_threshold (its label share over its largest share, background
+    # included): some group must hold the text as its dominant label. The paper's rule is
+    # the selection threshold alone (0.5). Chosen on the simulated benchmark
+    # (docs/benchmarks.md).
     presence_threshold: float = 0.95
+    # A sentence naming one object (or n) selects at most that many: the connected parts of
+    # the selection with the largest score sums (beyond the paper; "all the mugs" and
+    # plurals select every part). Chosen on the simulated benchmark (docs/benchmarks.md).
+    count_objects: bool = True
 
     _constraints = {"threshold": Real(0, 1), "select_threshold": Real(0, 1), "prior_threshold": Real(0, 1),
                     "presence_threshold": Real(0, 1),
@@ -68,7 +78,7 @@ class QueryConfig:
     def paper(self) -> "QueryConfig":
         """The paper's choices: referring expressions without a prior, one 3D answer each."""
         return replace(self, referring_prior="off", view_neighbors=0, view_transfer=False,
-                       presence_threshold=self.threshold)
+                       presence_threshold=self.threshold, count_objects=False)
 
 
 @dataclass
@@ -78,7 +88,7 @@ class QueryResult:
     selected: np.ndarray  # [N] bool
     group_scores: dict  # level -> [G] score before thresholding
     reason: str | None = None  # why nothing is selected (None when something is)
-    best: float = 0.0  # the best Gaussian's score before thresholding: the evidence for "here"
+    best: float = 0.0  # the best group's score at any level: the evidence for "here"
 
     @property
     def empty(self) -> bool:
@@ -96,13 +106,15 @@ def group_score(dist: np.ndarray, col: int, norm: str) -> np.ndarray:
 
 def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.ndarray], col: int,
                 index: NeighborIndex | None, cfg: QueryConfig = QueryConfig(),
-                prior: dict[str, np.ndarray] | None = None, presence: bool = True) -> QueryResult:
+                prior: dict[str, np.ndarray] | None = None, presence: bool = True,
+                objects: int | None = None) -> QueryResult:
     """Args:
         levels: level -> [N] group ids; dists: level -> [G, 1 + C] VASD; col: the query's
         column (1 + prompt index); index: the neighbour graph (None skips the filter);
         prior: level -> [G] weights in [0, 1] multiplying the group scores (None: none);
         presence: apply ``cfg.presence_threshold`` ("not here" below it), else the
-        selection threshold alone.
+        selection threshold alone; objects: keep at most this many connected parts of the
+        selection, those with the largest score sums (None: all; needs ``index``).
     """
     n = len(next(iter(levels.values())))
     s = np.zeros(n, np.float64)
@@ -114,18 +126,24 @@ def score_query(query: str, levels: dict[str, np.ndarray], dists: dict[str, np.n
         gs[lv] = g
         s += np.where(ids >= 0, g[np.maximum(ids, 0)], 0.0)
     s /= len(levels)
-    best = float(s.max()) if n else 0.0
+    # Presence is judged per group and level, not on the level average: an object that is one
+    # group at levels s and m but part of a larger one at l is still some group's dominant label.
+    best = max((float(g.max()) for lv, g in gs.items() if len(g) and (levels[lv] >= 0).any()), default=0.0)
     s[s < cfg.threshold] = 0.0
     lo, hi = (s.min(), s.max()) if n else (0.0, 0.0)
     need = max(cfg.threshold, cfg.presence_threshold) if presence else cfg.threshold
     if hi <= 0 or best < need:  # nothing here answers it: an empty answer, and why
+        why = (f"best group {best:.2f} < {need:g}" if best < need else
+               f"no Gaussian's score, averaged over levels, reaches {cfg.threshold:g}")
         return QueryResult(query, np.zeros(n, np.float32), np.zeros(n, bool), gs,
-                           f"nothing in this scene supports it; best group {best:.2f} < {need:g}", best)
+                           f"nothing in this scene supports it; {why}", best)
     s = (s - lo) / (hi - lo) if hi > lo else np.ones_like(s)
     if cfg.bilateral and index is not None:
         sigma_s = cfg.sigma_spatial if cfg.sigma_spatial is not None else cfg.sigma_spatial_scale * index.median_nn
         s = bilateral_filter(s, index, sigma_s, cfg.sigma_range)
     sel = s >= cfg.select_threshold
+    if objects is not None and index is not None:
+        sel = largest_objects(sel, s, index, objects)
     reason = None if sel.any() else f"no Gaussian reaches the selection threshold {cfg.select_threshold:g}"
     return QueryResult(query, s.astype(np.float32), sel, gs, reason, best)
 
@@ -137,6 +155,31 @@ def category_prior(dist: np.ndarray, col: int, cfg: QueryConfig) -> np.ndarray:
     if cfg.referring_prior == "gate":
         return (g >= cfg.prior_threshold).astype(np.float64)
     return g
+
+
+def largest_objects(sel: np.ndarray, s: np.ndarray, index: NeighborIndex, n: int) -> np.ndarray:
+    """[N] bool: the ``n`` connected parts of ``sel`` ([N] bool) with the largest sums of
+    ``s`` ([N] score). Two selected Gaussians are connected when one is among the other's
+    16 nearest neighbours within twice the scene's 16-NN distance: an object's Gaussians
+    touch, separate objects do not (touching objects stay one part, so nothing of a
+    target is cut off)."""
+    rows = np.nonzero(sel)[0]
+    if len(rows) == 0:
+        return sel
+    at = np.full(len(sel), -1, np.int64)
+    at[rows] = np.arange(len(rows))
+    nb = at[index.idx[rows]]  # [S, k] neighbour's place among the selected, -1 outside
+    near = (nb >= 0) & (index.dist2[rows] <= (2.0 * index.median_nn) ** 2)
+    i = np.repeat(np.arange(len(rows)), nb.shape[1])[near.ravel()]
+    graph = coo_matrix((np.ones(len(i), np.int8), (i, nb[near])), shape=(len(rows), len(rows)))
+    count, part = connected_components(graph, directed=False)
+    if count <= n:
+        return sel
+    mass = np.bincount(part, weights=s[rows], minlength=count)
+    keep = np.argsort(-mass, kind="stable")[:n]
+    out = np.zeros_like(sel)
+    out[rows[np.isin(part, keep)]] = True
+    return out
 
 
 def bilateral_filter(s: np.ndarray, index: NeighborIndex, sigma_s: float, sigma_r: float) -> np.ndarray:

@@ -70,7 +70,7 @@ def test_a_multi_target_sentence_selects_every_target(tmp_path, capsys):
     detector boxes each visible target, and every one of its groups passes."""
     import numpy as np
 
-    from gaussdet.query.targets import parse_targets
+    from gaussdet.query.targets import parse_targets, plural_label
     from gaussdet.synth.scene import make_scene
     from gaussdet.synth.write import write_scene
 
@@ -91,3 +91,12 @@ def test_a_multi_target_sentence_selects_every_target(tmp_path, capsys):
     hit = [t for t in multi["instances"] if sel.gaussians[inst == t].mean() > 0.5]
     assert hit == multi["instances"], (hit, multi)
     assert sel.gaussians[~np.isin(inst, multi["instances"])].mean() < 0.05
+    # the same evidence asked for one object selects one of them, the rest untouched
+    pipe = Pipeline.open(out)
+    head = parse_targets(multi["sentence"], gt["object_categories"]).head
+    votes = pipe.vasd(pipe.vasd_stats(), pipe.prompt_detections(multi["sentence"]))
+    one = pipe.score(f"the {head}", votes, 1)
+    hit = [t for t in multi["instances"] if one.selected[inst == t].mean() > 0.5]
+    assert len(hit) == 1, (hit, multi)
+    assert one.selected[~np.isin(inst, hit)].mean() < 0.05
+    assert pipe.score(f"all the {plural_label(head)}", votes, 1).selected.sum() == sel.gaussians.sum()
