@@ -5,7 +5,7 @@
     python benchmarks/vasd.py --part timing      # VASD vs the naive per-group loop, 50 and 200 groups
     python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
     python benchmarks/vasd.py --part collect --keep DIR   # score the kept masks of a quality run
-    python benchmarks/vasd.py --part bbox-evidence --keep DIR   # why the bbox baseline fails there
+    python benchmarks/vasd.py --part bbox-evidence --keep DIR   # the bbox baseline: rendered-mask vs footprint boxes
     python benchmarks/vasd.py --part filter --keep DIR   # bilateral filter off / spatial sigma 0.5x-4x
     python benchmarks/vasd.py --part repair --keep DIR   # group purity and best-match IoU before / after repair
 
@@ -176,30 +176,41 @@ def repair_purity(keep: str) -> dict:
 
 
 def bbox_evidence(keep: str) -> dict:
-    """Why the "GaussDet + bbox" baseline fails on the cluttered scenes: per seed of a kept
-    quality run, for the object groups (majority ground-truth instance is an object) of
-    each level: their purity, the IoU of the group's rendered-footprint box with the
-    majority object's true box in the group's top view (highest s_iv), and how often the
-    best-IoU detection there carries the right label. Reads the run's cached stages."""
+    """Why the "GaussDet + bbox" baseline fails on the synthetic scenes (#39): per seed of a
+    kept run (ROOT/scene, ROOT/run: a quality or generalized run's folder), the baseline with
+    the rendered mask's box (``bbox``, the paper's definition, matched at IoU > 0.5;
+    ``bbox-overlap`` at any overlap) and with the valid Gaussians' footprint box
+    (``bbox-footprint``), each as LeRF-OVS / Ref-LeRF beside the paper's setting; and for the
+    object groups of each level (majority ground-truth instance an object): their purity, the
+    IoU of each box with the majority object's true box in the group's top view (highest
+    s_iv), and how often the best-IoU detection there carries the right label. Reads the run's cached stages; each seed's numbers kept in ROOT/bbox.json."""
     from gaussdet.boxes import box_iou
+    from gaussdet.eval.ablations import run_variants
     from gaussdet.synth.sources import _bbox, instance_mask
-
-    from gaussdet.eval import group_quality
+    from gaussdet.vasd.bbox import rendered_boxes
 
     out = {}
-    for root, seed in _kept_seeds(keep):
+    for root in sorted(p for p in Path(keep).iterdir() if (p / "scene" / "gt" / "scene.json").is_file()):
+        done = root / "bbox.json"
+        if done.is_file():
+            out[root.name] = json.loads(done.read_text())
+            continue
+        seed = int(root.name.rsplit("_", 1)[1])
         sd = root / "scene"
         pipe, gt = _seed_pipeline(root, seed, record=False)
-        groups = pipe.groups()
-        stats = pipe.view_stats()  # of those groups
+        pipe.run(write_outputs=False)
+        table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
+                             ("paper", "bbox", "bbox-overlap", "bbox-footprint"))
+        groups, stats = pipe.groups(), pipe.view_stats()
         det = pipe.detections("labels", pipe.config.labels)
         inst = np.load(sd / "gt" / "gaussians.npz")["instance_ids"]
         cat = {o["instance"]: o["category"] for o in gt["objects"]}
-        masks = {}
-        per_level = {}
+        masks, per_level = {}, {}
         for lv, ids in groups.levels.items():
             st = stats[lv]
-            purity, iou_gt, right = [], [], []
+            cams = [pipe.detect_scene.camera(n) for n in st.view_names]
+            kinds = {"rendered": rendered_boxes(pipe.scene_tensors, cams, st.group_ids), "footprint": st.boxes}
+            purity, iou_gt, right = [], {k: [] for k in kinds}, {k: [] for k in kinds}
             for g in range(int(ids.max()) + 1):
                 u, c = np.unique(inst[ids == g], return_counts=True)
                 if len(u) == 0 or cat.get(int(u[c.argmax()])) is None:
@@ -210,20 +221,33 @@ def bbox_evidence(keep: str) -> dict:
                 name = st.view_names[v]
                 if name not in masks:
                     masks[name] = instance_mask(sd, name)
-                gb = _bbox(masks[name] == maj)
-                fb = st.boxes[v, g].astype(np.float64)
-                iou_gt.append(float(box_iou(fb[None], gb[None])[0, 0]) if gb is not None else 0.0)
-                d = det.images.get(name)
-                if d is not None and len(d):
-                    b = int(box_iou(fb[None], d.boxes.astype(np.float64))[0].argmax())
-                    right.append(det.prompts[int(d.labels[b])] == cat[maj])
-                else:
-                    right.append(False)
+                gb, d = _bbox(masks[name] == maj), det.images.get(name)
+                for k, boxes in kinds.items():
+                    fb = boxes[v, g].astype(np.float64)
+                    ok = np.isfinite(fb).all()
+                    iou_gt[k].append(float(box_iou(fb[None], gb[None])[0, 0]) if gb is not None and ok else 0.0)
+                    if d is not None and len(d) and ok:
+                        b = int(box_iou(fb[None], d.boxes.astype(np.float64))[0].argmax())
+                        right[k].append(det.prompts[int(d.labels[b])] == cat[maj])
+                    else:
+                        right[k].append(False)
             per_level[lv] = {"object_groups": len(purity), "median_purity": round(float(np.median(purity)), 3),
-                             "median_box_iou_with_true_box": round(float(np.median(iou_gt)), 3),
-                             "best_iou_detection_label_right": round(float(np.mean(right)), 3)}
-        out[root.name] = per_level
-    return {"bbox_evidence": out}
+                             **{f"median_{k}_box_iou_with_true_box": round(float(np.median(iou_gt[k])), 3)
+                                for k in kinds},
+                             **{f"{k}_best_iou_detection_label_right": round(float(np.mean(right[k])), 3)
+                                for k in kinds}}
+        out[root.name] = {"variants": table, "groups": per_level}
+        tmp = done.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out[root.name], indent=1))
+        tmp.replace(done)
+    ratios = {}
+    for k in ("bbox", "bbox-overlap", "bbox-footprint"):
+        for m in ("lerf_ovs_miou", "ref_lerf_miou"):
+            ratios[f"{k}/paper {m}"] = round(float(np.mean([r["variants"][k][m] / r["variants"]["paper"][m]
+                                                             for r in out.values()])), 3)
+    return {"bbox_evidence": out, "mean_ratios": ratios,
+            "note": "SIMULATED detector and masks (synthetic benchmark); the paper's ratios on real LeRF: "
+                    "bbox / VASD 0.51 LeRF-OVS, 0.63 Ref-LeRF"}
 
 
 def timing(n_views: int = 8) -> dict:
@@ -357,7 +381,7 @@ def main() -> None:
         res.update(filter_variants(args.keep))
     elif args.part == "bbox-evidence":
         if not args.keep:
-            raise SystemExit("--part bbox-evidence needs --keep DIR (the quality run's folder)")
+            raise SystemExit("--part bbox-evidence needs --keep DIR (a quality or generalized run's folder)")
         res.update(bbox_evidence(args.keep))
     elif args.part == "repair":
         if not args.keep:

@@ -13,7 +13,9 @@ and how every stage is done:
   files),
 * ``vasd``: :class:`~gaussdet.vasd.stats.VASDConfig` (view filtering, top-K ensemble, SBR),
 * ``query``: :class:`~gaussdet.query.score.QueryConfig` (thresholds, normalisation, filter),
-* ``label_assignment``: ``"vasd"`` (the paper) or ``"bbox"`` (the GaussDet + bbox baseline);
+* ``label_assignment``: ``"vasd"`` (the paper), ``"bbox"`` (the GaussDet + bbox baseline: the
+  rendered mask's box matched at IoU > 0.5), ``"bbox-overlap"`` (matched at any overlap) or
+  ``"bbox-footprint"`` (the valid Gaussians' extent, any overlap): :mod:`gaussdet.vasd.bbox`;
 * ``device``: where rendering, the isolated-groups pass and VASD's view statistics run
   (``auto``: CUDA when present). Instance-feature training and clustering stay on the CPU.
 
@@ -44,7 +46,7 @@ from gaussdet.vasd.stats import VASDConfig
 from gaussdet.views.generate import GenerateConfig
 
 MASK_SOURCES = ("sam", "classical", "simulated")
-LABEL_ASSIGNMENTS = ("vasd", "bbox")
+LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")
 PRESETS = ("default", "paper")
 API_KEY_ENV = "GAUSSDET_API_KEY"
 REPORT_KEY = "input_report"  # what the run found in its inputs (run.json only; not configuration)
@@ -169,7 +171,8 @@ class RunConfig:
         if self.segment_format not in WRITE_FORMATS:
             raise ConfigError(f"segment_format must be one of {', '.join(WRITE_FORMATS)}, got '{self.segment_format}'")
         if self.label_assignment not in LABEL_ASSIGNMENTS:
-            raise ConfigError(f"label_assignment must be 'vasd' or 'bbox', got '{self.label_assignment}'")
+            raise ConfigError(f"label_assignment must be one of {', '.join(LABEL_ASSIGNMENTS)}, "
+                              f"got '{self.label_assignment}'")
 
     @property
     def mask_budget(self) -> int | None:
@@ -217,7 +220,7 @@ class RunConfig:
             v = replace(v, repair=RepairConfig() if repair else None)
         if repair_coherence is not None and v.repair is not None:
             v = replace(v, repair=replace(v.repair, min_coherence=repair_coherence))
-        if cfg.label_assignment == "bbox":
+        if cfg.label_assignment.startswith("bbox"):
             v = replace(v, repair=None)
         if label_maps is not None:
             v = replace(v, label_maps=label_maps)

@@ -25,6 +25,7 @@ DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "qwen3", "qw
 SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 MASK_SOURCES = ("sam", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
+LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")  # = gaussdet.config.LABEL_ASSIGNMENTS (tested)
 SAM_MODELS = ("vit_h", "vit_l", "vit_b")
 SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"
 UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # = gaussdet.views.UP_CHOICES (tested)

@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from gaussdet.cli.options import (MASK_SOURCES, SAM_MODELS, SEGMENT_FORMATS, command, detector_config,
-                                  detector_options, generate_config, generate_options, model_views, scene_config,
-                                  scene_options, seed_option, set_threads, share, split, threads_option)
+from gaussdet.cli.options import (LABEL_ASSIGNMENTS, MASK_SOURCES, SAM_MODELS, SEGMENT_FORMATS, command,
+                                  detector_config, detector_options, generate_config, generate_options, model_views,
+                                  scene_config, scene_options, seed_option, set_threads, share, split, threads_option)
 from gaussdet.cli.stages import vote_candidates_option
 from gaussdet.errors import GaussDetError
 
@@ -70,7 +70,10 @@ def run_options(p: argparse.ArgumentParser) -> None:
     vote_candidates_option(p)
     p.add_argument("--no-sbr", action="store_true", help="ablation: discard background votes")
     p.add_argument("--topk", type=int, help="ablation: a single K instead of the ensemble (0 = all views)")
-    p.add_argument("--assign", default="vasd", choices=["vasd", "bbox"], help="bbox: the GaussDet + bbox baseline")
+    p.add_argument("--assign", default="vasd", choices=LABEL_ASSIGNMENTS,
+                   help="bbox: the GaussDet + bbox baseline (the groups' rendered-mask boxes matched to the "
+                        "detections at IoU > 0.5); bbox-overlap: at any overlap; bbox-footprint: the valid "
+                        "Gaussians' extent as the box")
     p.add_argument("--paper", action="store_true",
                    help="every choice of the paper (isolated significance, no group repair, no referring prior, one "
                         "3D answer per sentence), to reproduce its tables; the options below still override it")

@@ -5,8 +5,8 @@
 
 The paper's ablations (section 6 and supplementary D) are taken from the paper's
 setting: ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K instead of the
-ensemble), ``bbox`` (the "GaussDet + bbox" baseline), ``kmeans`` (OpenGaussian-style
-k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filter's
+ensemble), ``bbox`` (the "GaussDet + bbox" baseline; ``bbox-overlap``: matched at any overlap;
+``bbox-footprint``: with the valid Gaussians' extent as the group's box), ``kmeans`` (OpenGaussian-style k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filter's
 ``no-filter`` and ``sigma-<f>`` (spatial sigma f times the median 16-NN distance); and
 each choice beyond the paper alone on top of it: ``votes`` (the masks choose between a
 Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate`` /
@@ -70,8 +70,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, vasd=replace(v, sbr=False))
     if name.startswith("topk-"):
         return replace(cfg, query=replace(q, topk=int(name[5:])))
-    if name == "bbox":
-        return replace(cfg, label_assignment="bbox", vasd=replace(v, repair=None))
+    if name in ("bbox", "bbox-overlap", "bbox-footprint"):
+        return replace(cfg, label_assignment=name, vasd=replace(v, repair=None))
     if name == "sum-norm":
         return replace(cfg, query=replace(q, score_norm="sum"))
     if name == "no-filter":

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import asdict, replace
 from pathlib import Path
 
+import numpy as np
+
 from gaussdet.detect import Detector
 from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
@@ -19,7 +21,9 @@ from gaussdet.io.detections import Detections
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.sources import build_detector, detect, write_masks
 from gaussdet.store import array_digest, features_key
+from gaussdet.utils.atomic import save_npz
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
+from gaussdet.vasd.bbox import MATCH_IOU, rendered_boxes
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
 
@@ -159,7 +163,7 @@ class Stages:
         if rc is None:
             return stats
         if self._repaired_stats is None:
-            if self.config.label_assignment == "bbox":
+            if self.config.label_assignment.startswith("bbox"):
                 raise GaussDetError("group repair needs VASD votes; the bbox baseline assigns whole groups")
             self._repaired_stats = self._timed("group_repair", self._repair)(stats, rc)
         return self._repaired_stats
@@ -181,11 +185,37 @@ class Stages:
         """VASD of ``det``'s prompts per level (paper 4.4), or the bbox baseline."""
 
         def make():
-            if self.config.label_assignment == "bbox":
+            how = self.config.label_assignment
+            if how in ("bbox", "bbox-overlap"):
+                iou = MATCH_IOU if how == "bbox" else 0.0
+                return {lv: bbox_baseline(s, det, self._rendered_boxes(lv, s), iou) for lv, s in stats.items()}
+            if how == "bbox-footprint":
                 return {lv: bbox_baseline(s, det) for lv, s in stats.items()}
             return {lv: vasd_from_stats(s, det, self.config.vasd) for lv, s in stats.items()}
 
         return self._timed("vasd_labels", make)()
+
+    def _rendered_boxes(self, lv: str, stats: ViewStats) -> np.ndarray:
+        """[V, G, 4] boxes of the groups' rendered masks in the statistics' views (the bbox
+        baseline's), rendered once and kept in OUT (every variant on the run shares them)."""
+        path = self.store.out / "vasd" / f"bbox_boxes_{lv}.npz"
+        V, G = stats.visibility.shape
+
+        def load():
+            try:
+                b = np.load(path)["boxes"]
+                return b if b.shape == (V, G, 4) else None
+            except (OSError, KeyError, ValueError):
+                return None
+
+        def make():
+            cams = [self.detect_scene.camera(n) for n in stats.view_names]
+            return rendered_boxes(self.scene_tensors, cams, stats.group_ids, progress=self.progress)
+
+        inputs = {"gaussians": self._key("gaussians"), "cameras": self._key("detect_cameras"),
+                  "groups": array_digest(stats.group_ids), "views": list(stats.view_names)}
+        return self.store.cached(f"bbox boxes ({lv})", path, inputs, self._timed("bbox_renders", make), load,
+                                 lambda b: save_npz(path, boxes=b))
 
     def neighbor_index(self) -> NeighborIndex:
         """The 16-NN graph of the Gaussian centres (for the bilateral filter)."""

@@ -80,24 +80,27 @@ def vasd_from_stats(stats: ViewStats, det: Detections, cfg: VASDConfig = VASDCon
     return VASD(stats.level, list(det.prompts), tuple(cfg.ks), per_k, per_k.mean(0), votes)
 
 
-def bbox_baseline(stats: ViewStats, det: Detections) -> VASD:
+def bbox_baseline(stats: ViewStats, det: Detections, boxes: np.ndarray | None = None, min_iou: float = 0.0) -> VASD:
     """"GaussDet + bbox" (paper, supplementary D): in every view where a group is visible,
-    the box of its rendered footprint is matched to the detection of highest IoU, whose
-    label is the group's vote there (no vote where no detection overlaps); the
-    distribution is the vote histogram over views (majority vote). There is no background
-    class: that is the baseline's weakness the paper measures."""
+    its box (``boxes`` [V, G, 4], NaN where it has none: the rendered mask's box,
+    :func:`gaussdet.vasd.bbox.rendered_boxes`; None: the statistics' footprint boxes) is
+    matched to the detection of highest IoU, whose label is the group's vote there (no vote
+    where no detection overlaps it by more than ``min_iou``); the distribution is the vote histogram over views
+    (majority vote). There is no background class: that is the baseline's weakness the
+    paper measures."""
 
     C = len(det.prompts)
     V, G = stats.visibility.shape
+    boxes = stats.boxes if boxes is None else boxes
     votes = np.zeros((V, G, C + 1))
     for v, name in enumerate(stats.view_names):
         d = det.images.get(name)
-        seen = np.nonzero(stats.visibility[v] > 0)[0]
+        seen = np.nonzero((stats.visibility[v] > 0) & np.isfinite(boxes[v]).all(1))[0]
         if d is None or len(d) == 0 or len(seen) == 0:
             continue
-        iou = box_iou(stats.boxes[v, seen].astype(np.float64), d.boxes.astype(np.float64))
+        iou = box_iou(boxes[v, seen].astype(np.float64), d.boxes.astype(np.float64))
         best = iou.argmax(1)
-        ok = iou[np.arange(len(seen)), best] > 0
+        ok = iou[np.arange(len(seen)), best] > min_iou
         votes[v, seen[ok], d.labels[best[ok]] + 1] = 1.0
     tot = votes.sum(0)
     s = tot.sum(1, keepdims=True)

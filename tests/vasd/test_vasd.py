@@ -143,3 +143,64 @@ def test_all_levels_at_once_equal_each_level_alone_and_share_a_render(monkeypatc
             np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(both[lv].visibility, one.visibility)
         np.testing.assert_array_equal(both[lv].boxes, one.boxes)
+
+
+def test_bbox_baseline_boxes_the_rendered_mask_not_the_strays():
+    """#39: the "GaussDet + bbox" box of a group is its rendered mask's box; a few faint stray
+    Gaussians of the group (three at the far right, opacity 0.35: valid votes, but under the
+    mask's 0.5) stretch the footprint box over the image but enter no pixel of the rendered
+    mask, so the baseline still matches the group to the detection on its blob."""
+    from gaussdet.vasd.bbox import rendered_boxes
+    from gaussdet.vasd.vasd import bbox_baseline
+
+    m, gids = two_blobs()
+    stray = GaussianModel.from_activated(np.array([[1.2, 0, -0.2], [1.3, 0, 0.1], [1.25, 0, -0.3]]),
+                                         np.full((3, 3), 0.03), np.tile([1, 0, 0, 0], (3, 1)), np.full(3, 0.35),
+                                         rgb=np.full((3, 3), 0.5))
+    m = GaussianModel(*(np.concatenate([getattr(m, k), getattr(stray, k)]) for k in
+                        ("means", "log_scales", "quats_raw", "opacity_logits", "sh")))
+    gids = np.concatenate([gids, [0, 0, 0]])
+    st, cs = scene_tensors(m), cams(3)
+    vs = compute_view_stats(st, cs, gids, "0", VASDConfig(), progress=False)
+    boxes = rendered_boxes(st, cs, gids)
+    assert boxes.shape == (3, 2, 4)
+    for v in range(3):
+        assert boxes[v, 0, 2] <= 34 < vs.boxes[v, 0, 2]  # the mask ends at the blob; the footprint does not
+        assert boxes[v, 1, 0] >= 30 and boxes[v, 1, 2] <= 64
+    det = Detections(["mug", "bowl"])
+    for c in cs:  # tight boxes on each blob
+        det.images[c.name] = ImageDetections(boxes[int(c.name[1])].copy(), np.array([0, 1]),
+                                             np.ones(2, np.float32), 64, 48)
+    assert bbox_baseline(vs, det, boxes).ensemble[:, 1:].argmax(1).tolist() == [0, 1]
+    empty = rendered_boxes(st, cs, np.full(len(gids), -1))
+    assert empty.shape == (3, 0, 4)
+
+
+def test_the_bbox_baseline_runs_from_rendered_masks_once_a_run(tmp_path, monkeypatch):
+    """``gaussdet run --assign bbox`` on ground-truth groups selects the queried objects; the
+    rendered-mask boxes are rendered once and kept in OUT, so a second variant on the same
+    OUT (``bbox-overlap``) renders none."""
+    from dataclasses import replace
+
+    import gaussdet.pipeline.stages as stages
+    from gaussdet.cli import main
+    from gaussdet.pipeline import Pipeline
+    from tests.helpers import tiny_synth_scene
+
+    sc, gt, ids = tiny_synth_scene(tmp_path, seed=2)
+    out = tmp_path / "out"
+    labels = gt["object_categories"]
+    assert main(["run", str(sc), "--out", str(out), "--groups", str(ids), "--mask-source", "simulated",
+                 "--detector", "simulated", "--labels", ";".join(labels), "--assign", "bbox",
+                 "--output-views", gt["eval_frames"][0]]) == 0
+    assert sorted(p.name for p in (out / "vasd").glob("bbox_boxes_*.npz")) == ["bbox_boxes_0.npz"]
+    inst = np.load(sc / "gt" / "gaussians.npz")["instance_ids"]
+    pipe = Pipeline.open(out)
+    obj = gt["objects"][0]
+    sel = pipe.query(obj["category"]).gaussians
+    assert sel[inst == obj["instance"]].mean() > 0.5
+    calls = []
+    monkeypatch.setattr(stages, "rendered_boxes", lambda *a, **k: calls.append(1))
+    again = Pipeline(pipe.scene, replace(pipe.config, label_assignment="bbox-overlap"), out, progress=False,
+                     record=False)
+    assert again.answer(obj["category"]).selected.any() and not calls
