@@ -1,6 +1,6 @@
 """VASD quality, cost and query latency.
 
-    python benchmarks/vasd.py --part quality [--preset cluttered --seeds 0,1,2]
+    python benchmarks/vasd.py --part quality [--preset cluttered --seeds 0,1,2] [--errors correlated]
     python benchmarks/vasd.py --part label-maps [--preset cluttered]   # masks vs boxes, simulated mask detector
     python benchmarks/vasd.py --part timing      # VASD vs the naive per-group loop, 50 and 200 groups
     python benchmarks/vasd.py --part latency     # in-vocabulary query on 1M Gaussians
@@ -63,7 +63,7 @@ def _kept_seeds(keep: str):
 
 
 def quality(preset: str, seeds: list[int], keep: str | None, detector: str = "simulated",
-            variants: tuple[str, ...] | None = None) -> dict:
+            variants: tuple[str, ...] | None = None, errors: str | None = None) -> dict:
     from gaussdet.eval.ablations import BENCHMARK_VARIANTS, run_variants
     from gaussdet.synth.scene import make_scene
     from gaussdet.synth.write import write_scene
@@ -78,7 +78,7 @@ def quality(preset: str, seeds: list[int], keep: str | None, detector: str = "si
             continue
         t = time.perf_counter()
         if not (sd / "gt" / "scene.json").is_file():
-            write_scene(make_scene(preset, seed), sd, progress=False)
+            write_scene(make_scene(preset, seed, errors=errors), sd, progress=False)
         pipe, gt = _seed_pipeline(root, seed, detector=detector)
         pipe.run(write_outputs=False)
         table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
@@ -95,7 +95,8 @@ def quality(preset: str, seeds: list[int], keep: str | None, detector: str = "si
     for n in names:
         mean[n] = {k: round(float(np.mean([per_seed[s]["variants"][n][k] for s in seeds])), 4)
                    for k in ("lerf_ovs_miou", "ref_lerf_miou", "ref_lerf_miou_refersplat")}
-    return {"preset": preset, "seeds": seeds, "detector": detector, "mean": mean, "per_seed": per_seed,
+    return {"preset": preset, "seeds": seeds, "detector": detector, "errors": errors or "the preset's",
+            "mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json: "
                     "detector_noise, referring_noise; empty = the defaults)"}
 
@@ -361,11 +362,15 @@ def main() -> None:
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
+    ap.add_argument("--errors", choices=["correlated", "independent"],
+                    help="the simulated detectors' errors (gaussdet synth --errors; default: the preset's)")
+    ap.add_argument("--variants", help="comma-separated variants for --part quality (default: the benchmark's table)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     res = {"benchmark": f"vasd-{args.part}", "machine": machine()}
     if args.part == "quality":
-        res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep))
+        res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep, errors=args.errors,
+                           variants=tuple(args.variants.split(",")) if args.variants else None))
     elif args.part == "label-maps":
         from gaussdet.eval.ablations import LABEL_MAP_VARIANTS
 

@@ -40,6 +40,10 @@ def register(sub) -> None:
                 "gaussdet synth scenes/small --preset small --seed 0", cmd_synth)
     p.add_argument("out", help="output folder")
     p.add_argument("--preset", default="small", choices=list(SYNTH_PRESETS))
+    p.add_argument("--errors", choices=["correlated", "independent"],
+                   help="the simulated detectors' errors: correlated (the same misses, confusions and misread "
+                        "sentences from similar viewpoints, as a real model's) or independent (drawn afresh in "
+                        "every view); default: independent, as the presets are measured")
     seed_option(p)
 
 
@@ -163,8 +167,9 @@ def cmd_synth(args) -> int:
 
     if args.preset not in PRESETS:
         raise GaussDetError(f"unknown preset '{args.preset}' (choose from {', '.join(PRESETS)})")
-    scene = make_scene(args.preset, args.seed)
+    scene = make_scene(args.preset, args.seed, errors=args.errors)
     write_scene(scene, args.out)
-    print(f"wrote synthetic scene '{args.preset}' (seed {args.seed}): {len(scene.gaussians)} Gaussians, "
-          f"{len(scene.objects)} objects, {len(scene.cameras)} views -> {args.out}")
+    errs = "correlated" if scene.meta.get("errors") else "independent"
+    print(f"wrote synthetic scene '{args.preset}' (seed {args.seed}, {errs} detector errors): "
+          f"{len(scene.gaussians)} Gaussians, {len(scene.objects)} objects, {len(scene.cameras)} views -> {args.out}")
     return 0

@@ -22,6 +22,7 @@ from gaussdet.io.cameras import Camera
 from gaussdet.io.detections import ImageDetections
 from gaussdet.query.referring import head_category
 from gaussdet.query.targets import parse_targets
+from gaussdet.synth.errors import CorrelatedErrors
 from gaussdet.synth.sources import (AbsentNoise, DetectorNoise, MaskDetectorNoise, load_gt, scene_cameras,
                                     simulated_absent, simulated_detections, simulated_multi, simulated_referring)
 from gaussdet.synth.vocab import CATEGORIES, lookalikes
@@ -56,6 +57,10 @@ class SimulatedDetector(Detector):
             cfg["mask_noise"] = self.mask_noise.__dict__
         if self.gt.get("absent_noise"):  # (absent for the presets with the defaults: their cache keys stay)
             cfg["absent_noise"] = self.absent.__dict__
+        # errors that persist across views (a scene made with them; gaussdet.synth.errors), else None
+        self.errors = CorrelatedErrors(**self.gt["errors"]) if self.gt.get("errors") is not None else None
+        if self.errors is not None:
+            cfg["errors"] = self.errors.__dict__
         super().__init__(self.NAME, cfg, simulated=True, per_prompt=True)
 
     def kind(self, prompt: str) -> tuple[str, list[int]]:
@@ -97,22 +102,23 @@ class SimulatedDetector(Detector):
         kinds = {p: self.kind(p) for p in prompts}
         if all(k == "category" for k, _ in kinds.values()):  # several categories at once may be confused
             det = simulated_detections(self.scene_dir, prompts, self.noise, seed=self.seed, cameras=cams,
-                                       masks=self.mask_noise)
+                                       masks=self.mask_noise, errors=self.errors)
             return Detected(det.images.get(image_name, ImageDetections.empty(w, h)), {})
         parts = []
         for i, p in enumerate(prompts):  # one prompt at a time, as the pipeline asks (per_prompt)
             k, ids = kinds[p]
             if k == "category":
                 d = simulated_detections(self.scene_dir, [p], self.noise, seed=self.seed, cameras=cams,
-                                         masks=self.mask_noise)
+                                         masks=self.mask_noise, errors=self.errors)
             elif k == "referring":
-                d = simulated_referring(self.scene_dir, [p], seed=self.seed, cameras=cams, **self.referring)
+                d = simulated_referring(self.scene_dir, [p], seed=self.seed, cameras=cams, errors=self.errors,
+                                        **self.referring)
             elif k == "multi":
                 d = simulated_multi(self.scene_dir, [p], {p: ids}, seed=self.seed, cameras=cams,
                                     p_correct=self.referring.get("p_correct", 0.8))
             else:
                 d = simulated_absent(self.scene_dir, [p], {p: ids}, {p: k.split("-")[1]}, self.absent,
-                                     seed=self.seed, cameras=cams)
+                                     seed=self.seed, cameras=cams, errors=self.errors)
             one = d.images.get(image_name, ImageDetections.empty(w, h))
             parts.append(one.relabelled(np.full(len(one), i, np.int64)))
         return Detected(ImageDetections.concat(parts, w, h), {})

@@ -9,13 +9,14 @@ each other from many views.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from gaussdet.io.cameras import Camera, intrinsics, look_at
 from gaussdet.io.gaussians import GaussianModel
 from gaussdet.synth import shapes
+from gaussdet.synth.errors import CorrelatedErrors
 from gaussdet.synth.vocab import CATEGORIES, COLORS, STRUCTURES, object_colors
 
 TABLE_Z = 0.75
@@ -37,6 +38,9 @@ class Preset:
     # fields, and the referring detector's p_correct / p_distractor; () = their defaults
     detector_noise: tuple = ()
     referring_noise: tuple = ()
+    # errors that persist across views (gaussdet.synth.errors.CorrelatedErrors fields), None:
+    # every error drawn afresh in each view (the presets' numbers before #39)
+    errors: tuple | None = None
 
 
 PRESETS = {
@@ -96,8 +100,11 @@ class SynthScene:
         return sorted({o.category for o in self.objects})
 
 
-def make_scene(preset: str = "small", seed: int = 0, n_objects: int | None = None, n_views: int | None = None) -> SynthScene:
-    """Generate a scene. Same preset and seed give the same scene, bit for bit."""
+def make_scene(preset: str = "small", seed: int = 0, n_objects: int | None = None, n_views: int | None = None,
+               errors: str | None = None) -> SynthScene:
+    """Generate a scene. Same preset and seed give the same scene, bit for bit.
+    ``errors``: ``"correlated"`` (errors that persist across views, with the preset's
+    parameters or the defaults), ``"independent"`` (each view afresh), None: the preset's."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset '{preset}'; choose from {', '.join(PRESETS)}")
     pr = PRESETS[preset]
@@ -144,7 +151,16 @@ def make_scene(preset: str = "small", seed: int = 0, n_objects: int | None = Non
     cams = _cameras(rng, pr, nv=pr.n_views if n_views is None else n_views)
     return SynthScene(g, cams, objects, inst.astype(np.int32), class_ids, struct.astype(np.int32), classes, preset, seed,
                       meta={"table_z": TABLE_Z, "table_size": pr.table, "detector_noise": dict(pr.detector_noise),
-                            "referring_noise": dict(pr.referring_noise)})
+                            "referring_noise": dict(pr.referring_noise), "errors": _errors(pr, errors)})
+
+
+def _errors(pr: Preset, errors: str | None) -> dict | None:
+    """The correlated errors' parameters a scene records (None: independent errors)."""
+    if errors not in (None, "correlated", "independent"):
+        raise ValueError(f"errors must be 'correlated' or 'independent', got '{errors}'")
+    if errors == "independent" or (errors is None and pr.errors is None):
+        return None
+    return asdict(CorrelatedErrors(**dict(pr.errors or ())))
 
 
 def _place_objects(rng, pr: Preset, nobj: int) -> list[SynthObject]:

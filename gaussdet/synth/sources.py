@@ -7,6 +7,8 @@
   box the mask's box; the same misses, confusions and false detections).
 * :func:`simulated_referring`: a referring detector that boxes the right instance with
   probability ``p_correct``, else a same-category distractor, else nothing.
+* :mod:`gaussdet.synth.errors`: with ``errors``, the detectors' misses, look-alike boxes
+  and misread sentences persist across views, as a real model's do.
 * :func:`simulated_masks`: SAM-like masks in the LangSplat ``_s.npy`` layout (levels
   default/s/m/l, global ids, -1 = none) with over- and under-segmentation.
 
@@ -38,7 +40,10 @@ from gaussdet.io.gaussians import read_ply
 from gaussdet.io.rle import encode
 from gaussdet.io.scene import find_ply
 from gaussdet.render.view import render_label_map, scene_tensors
+from gaussdet.synth import errors as E
+from gaussdet.synth.errors import CorrelatedErrors
 from gaussdet.synth.referring import referent
+from gaussdet.synth.vocab import lookalikes
 from gaussdet.utils.atomic import save_npy, write_json
 
 
@@ -181,17 +186,21 @@ def _jitter(rng, box, s, w, h):
 
 def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise: DetectorNoise = DetectorNoise(),
                          seed: int = 0, frames: list[str] | None = None, cameras: list[Camera] | None = None,
-                         masks: MaskDetectorNoise | None = None) -> Detections:
+                         masks: MaskDetectorNoise | None = None, errors: CorrelatedErrors | None = None) -> Detections:
     """Boxes for ``prompts`` (object categories) in every view (``cameras``, default the
     scene's own; ``frames``: only these names), from the ground truth. ``masks``: also an
     instance mask per detection, with this noise (the box is then the mask's box); the
-    detections themselves (misses, confusions, false ones, scores) are the box detector's."""
+    detections themselves (misses, confusions, false ones, scores) are the box detector's.
+    ``errors``: misses, confusions and look-alike boxes that persist across views
+    (:mod:`gaussdet.synth.errors`); None draws each afresh in every view."""
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
     objs = gt["objects"]
     det = Detections(list(prompts), {}, {"detector": "simulated", "simulated": True, "noise": asdict(noise), "seed": seed})
     if masks is not None:
         det.info.update(detector="simulated-masks", mask_noise=asdict(masks))
+    if errors is not None:
+        det.info["errors"] = asdict(errors)
     pidx = {p: i for i, p in enumerate(prompts)}
     for cam in _cameras(scene_dir, cameras, frames):
         name = cam.name
@@ -202,16 +211,23 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
         boxes_here, shown = [], []  # every visible object's box and instance
         for o in objs:
             vis = m == o["instance"]
-            if vis.sum() < noise.min_pixels:
+            px = int(vis.sum())
+            if px < noise.min_pixels:
                 continue
             box = _bbox(vis)
             boxes_here.append(box)
             shown.append(o["instance"])
-            if o["category"] not in pidx or rng.random() < noise.miss_rate:
-                continue
-            lab = pidx[o["category"]]
-            if len(prompts) > 1 and rng.random() < noise.confusion:
-                lab = int(rng.choice([i for i in range(len(prompts)) if i != lab]))
+            if errors is not None:
+                rows += _lookalike_rows(errors, seed, cam, o, box, prompts, w, h, rng, noise.jitter)
+                if o["category"] not in pidx or _missed(errors, noise, seed, cam, o, px):
+                    continue
+                lab = _confused(errors, noise, seed, cam, o, prompts, pidx[o["category"]])
+            else:
+                if o["category"] not in pidx or rng.random() < noise.miss_rate:
+                    continue
+                lab = pidx[o["category"]]
+                if len(prompts) > 1 and rng.random() < noise.confusion:
+                    lab = int(rng.choice([i for i in range(len(prompts)) if i != lab]))
             rows.append((_jitter(rng, box, noise.jitter, w, h), lab, rng.uniform(0.45, 0.98), o["instance"], 1.0))
             if rng.random() < noise.duplicates:
                 rows.append((_jitter(rng, box, noise.jitter * 2.5, w, h), lab, rng.uniform(0.2, 0.6), o["instance"],
@@ -236,6 +252,40 @@ def simulated_detections(scene_dir: str | os.PathLike, prompts: list[str], noise
             rows = [r for r in rows if _sized(r[0])]
         det.images[name] = _detections(rows, w, h, mask_list)
     return det
+
+
+def _missed(errors: CorrelatedErrors, noise: DetectorNoise, seed: int, cam: Camera, o: dict, pixels: int) -> bool:
+    """A miss that persists: the same object, small or hidden, from similar viewpoints."""
+    x = E.miss_logit(errors, noise.miss_rate, seed, cam, o, pixels)
+    return E.happens(errors, x, seed, cam.name, "miss", o["instance"])
+
+
+def _confused(errors: CorrelatedErrors, noise: DetectorNoise, seed: int, cam: Camera, o: dict, prompts: list[str],
+              lab: int) -> int:
+    """The label of ``o``'s box when several prompts are asked at once: sometimes, for the
+    same objects from similar viewpoints, the look-alike category this object passes for."""
+    if len(prompts) < 2:
+        return lab
+    alike = [i for i, p in enumerate(prompts) if p in lookalikes(o["category"])]
+    x = E.logit(noise.confusion) + errors.lookalike_spread * E.persistent(seed, "confuse", o["instance"])
+    x += E.view_term(errors, seed, ("confuse", o["instance"]), E.direction(cam, o["position"]))
+    if not E.happens(errors, x, seed, cam.name, "confuse", o["instance"]):
+        return lab
+    pool = alike or [i for i in range(len(prompts)) if i != lab]
+    return pool[int(E.persistent_share(seed, "confuser", o["instance"]) * len(pool))]
+
+
+def _lookalike_rows(errors: CorrelatedErrors, seed: int, cam: Camera, o: dict, box, prompts: list[str], w: int,
+                    h: int, rng, jitter: float) -> list:
+    """Boxes on ``o`` for the prompts of categories it looks like (an orange for "apple"):
+    the same objects, from similar viewpoints, for the same prompts."""
+    rows = []
+    for i, p in enumerate(prompts):
+        if p != o["category"] and o["category"] in lookalikes(p):
+            x = E.lookalike_logit(errors, seed, cam, o, p)
+            if E.happens(errors, x, seed, cam.name, "lookalike", o["instance"], p):
+                rows.append((_jitter(rng, box, jitter * 1.5, w, h), i, rng.uniform(0.25, 0.7), o["instance"], 1.5))
+    return rows
 
 
 def _random_box(rng, w: int, h: int) -> np.ndarray:
@@ -286,9 +336,14 @@ def _noisy_mask(rng, inst: np.ndarray, thing: int | None, box: np.ndarray, noise
 
 def simulated_absent(scene_dir: str | os.PathLike, prompts: list[str], similar: dict[str, list[int]],
                      kinds: dict[str, str], noise: AbsentNoise = AbsentNoise(), jitter: float = 0.05, seed: int = 0,
-                     cameras: list[Camera] | None = None) -> Detections:
+                     cameras: list[Camera] | None = None, errors: CorrelatedErrors | None = None) -> Detections:
     """Boxes for prompts about nothing in the scene (``kinds[p]``: ``category`` or
-    ``sentence``), on their ``similar[p]`` objects or at random (see :class:`AbsentNoise`)."""
+    ``sentence``), on their ``similar[p]`` objects or at random (see :class:`AbsentNoise`).
+    ``errors``: the same look-alike objects draw an absent category's boxes from similar
+    viewpoints, and an absent sentence is read as its similar object for good or not at all
+    (:mod:`gaussdet.synth.errors`); None draws each view afresh."""
+    if errors is not None:
+        return _absent_correlated(Path(scene_dir), prompts, similar, kinds, noise, jitter, seed, cameras, errors)
     scene_dir = Path(scene_dir)
     det = Detections(list(prompts), {}, {"detector": "simulated-absent", "simulated": True, "noise": asdict(noise),
                                          "seed": seed})
@@ -312,6 +367,41 @@ def simulated_absent(scene_dir: str | os.PathLike, prompts: list[str], similar: 
                 else:
                     box = _random_box(rng, w, h)
                 rows.append((box, pi, rng.uniform(0.1, 0.45)))
+        rows = [r for r in rows if _sized(r[0])]
+        det.images[cam.name] = _detections(rows, w, h)
+    return det
+
+
+def _absent_correlated(scene_dir: Path, prompts, similar, kinds, noise: AbsentNoise, jitter: float, seed: int,
+                       cameras, errors: CorrelatedErrors) -> Detections:
+    """:func:`simulated_absent` with errors that persist across views."""
+    det = Detections(list(prompts), {}, {"detector": "simulated-absent", "simulated": True, "noise": asdict(noise),
+                                         "errors": asdict(errors), "seed": seed})
+    objs = {o["instance"]: o for o in load_gt(scene_dir)["objects"]}
+    for cam in _cameras(scene_dir, cameras, None):
+        m = gt_instance_mask(scene_dir, cam)
+        ids, counts = np.unique(m[m >= 0], return_counts=True)
+        visible = {i: c for i, c in zip(ids.tolist(), counts.tolist()) if c >= 40}
+        w, h = cam.width, cam.height
+        rows = []
+        for pi, p in enumerate(prompts):
+            rng = np.random.default_rng([seed, zlib.crc32(cam.name.encode()), zlib.crc32(p.encode()), 2])
+            near = [i for i in similar.get(p, []) if i in visible]
+            if kinds.get(p) == "sentence":  # read as its most similar object, for good, from similar views
+                if near:
+                    pick = max(near, key=visible.get)
+                    x = E.logit(noise.sentence) + errors.lookalike_spread * E.persistent(seed, "absent", p)
+                    x += E.view_term(errors, seed, ("absent", p), E.direction(cam, objs[pick]["position"]))
+                    if E.happens(errors, x, seed, cam.name, "absent", p):
+                        rows.append((_jitter(rng, _bbox(m == pick), jitter, w, h), pi, rng.uniform(0.3, 0.8)))
+                continue
+            for i in near:  # the look-alikes this prompt draws to, each for good
+                if E.persistent_share(seed, "hallucinating", p, i) < errors.hallucinating:
+                    x = E.lookalike_logit(errors, seed, cam, objs[i], p)
+                    if E.happens(errors, x, seed, cam.name, "hallucinate", p, i):
+                        rows.append((_jitter(rng, _bbox(m == i), jitter * 2, w, h), pi, rng.uniform(0.1, 0.45)))
+            for _ in range(rng.poisson(noise.category_boxes * (1 - noise.lookalike))):  # and at random
+                rows.append((_random_box(rng, w, h), pi, rng.uniform(0.1, 0.45)))
         rows = [r for r in rows if _sized(r[0])]
         det.images[cam.name] = _detections(rows, w, h)
     return det
@@ -341,9 +431,11 @@ def simulated_multi(scene_dir: str | os.PathLike, sentences: list[str], targets:
 
 def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_correct: float = 0.8,
                         p_distractor: float = 0.5, jitter: float = 0.05, seed: int = 0,
-                        frames: list[str] | None = None, cameras: list[Camera] | None = None) -> Detections:
+                        frames: list[str] | None = None, cameras: list[Camera] | None = None,
+                        errors: CorrelatedErrors | None = None) -> Detections:
     """A referring detector: each sentence is a prompt; one box (or none) per view
-    (``cameras``, default the scene's own)."""
+    (``cameras``, default the scene's own). ``errors``: a share of the sentences is misread
+    for good (:func:`_misread`), the rest err as without."""
 
     scene_dir = Path(scene_dir)
     gt = load_gt(scene_dir)
@@ -356,7 +448,8 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
                             f"unknown: '{unknown[0]}'", scene_dir / "gt" / "scene.json")
     objs = gt["objects"]
     det = Detections(list(sentences), {}, {"detector": "simulated-referring", "simulated": True,
-                                           "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed})
+                                           "p_correct": p_correct, "p_distractor": p_distractor, "seed": seed,
+                                           **({"errors": asdict(errors)} if errors is not None else {})})
     for cam in _cameras(scene_dir, cameras, frames):
         m = gt_instance_mask(scene_dir, cam)
         ids, counts = np.unique(m[m >= 0], return_counts=True)
@@ -368,7 +461,10 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
             target = referent(e, objs, visible, cam)
             r = rng.random()
             pick = None
-            if target is not None and visible.get(target, 0) >= 40 and r < p_correct:
+            wrong = _misread(errors, seed, e, objs, visible, cam, target) if errors is not None else None
+            if wrong is not None and E.happens(errors, E.logit(errors.misread_views), seed, cam.name, "misread", s):
+                pick = wrong
+            elif target is not None and visible.get(target, 0) >= 40 and r < p_correct:
                 pick = target
             elif rng.random() < p_distractor:
                 same = [o["instance"] for o in objs if o["category"] == e["category"] and o["instance"] != target
@@ -383,6 +479,33 @@ def simulated_referring(scene_dir: str | os.PathLike, sentences: list[str], p_co
                 rows.append((box, si, rng.uniform(0.5, 0.95)))
         det.images[cam.name] = _detections(rows, cam.width, cam.height)
     return det
+
+
+def _misread(errors: CorrelatedErrors, seed: int, e: dict, objs: list[dict], visible: dict, cam: Camera,
+             target: int | None) -> int | None:
+    """The object a misread sentence names in this view, or None (read right, or its stand-in
+    not visible). A share ``errors.misread`` of the sentences is misread for good: a
+    viewpoint sentence as its mirror ("the leftmost" read as the rightmost), any other as one
+    fixed distractor, a same-category object where there is one, else the nearest object of
+    a look-alike category, else the nearest object."""
+    s = e["sentence"]
+    if E.persistent_share(seed, "misread", s) >= errors.misread:
+        return None
+    if e["kind"].startswith("viewpoint"):
+        mirror = dict(e, kind="viewpoint-right" if e["kind"].endswith("left") else "viewpoint-left")
+        pick = referent(mirror, objs, visible, cam)
+        return pick if pick is not None and pick != target else None
+    me = objs[e["instance"]]
+    pos = np.asarray(me["position"])
+    order = sorted((o for o in objs if o["instance"] != e["instance"]),
+                   key=lambda o: float(np.linalg.norm(np.asarray(o["position"]) - pos)))
+    same = [o for o in order if o["category"] == me["category"]]
+    alike = [o for o in order if o["category"] in lookalikes(me["category"])]
+    pool = same or alike[:3] or order[:3]
+    if not pool:
+        return None
+    pick = pool[int(E.persistent_share(seed, "distractor", s) * len(pool))]["instance"]
+    return pick if visible.get(pick, 0) >= 40 else None
 
 
 def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise = MaskNoise(),

@@ -63,7 +63,8 @@ def write_scene(scene: SynthScene, out: str | os.PathLike, eval_every: int = 4, 
              structure_ids=scene.structure_ids)
     objects = [
         {"instance": o.instance, "category": o.category, "color": o.color, "size": o.size,
-         "position": [round(float(x), 5) for x in o.position], "support": o.support}
+         "position": [round(float(x), 5) for x in o.position], "support": o.support,
+         "radius": round(float(o.radius), 5), "height": round(float(o.height), 5)}
         for o in scene.objects
     ]
     write_json(out / "gt" / "scene.json", {
@@ -71,6 +72,7 @@ def write_scene(scene: SynthScene, out: str | os.PathLike, eval_every: int = 4, 
         "preset": scene.preset,
         "detector_noise": scene.meta.get("detector_noise", {}),  # the simulated sources' noise beyond their defaults
         "referring_noise": scene.meta.get("referring_noise", {}),
+        **({"errors": scene.meta["errors"]} if scene.meta.get("errors") else {}),  # errors that persist across views
         "seed": scene.seed,
         "classes": scene.classes,
         "object_categories": scene.object_categories,
