@@ -342,41 +342,11 @@ def simulated_absent(scene_dir: str | os.PathLike, prompts: list[str], similar: 
     ``errors``: the same look-alike objects draw an absent category's boxes from similar
     viewpoints, and an absent sentence is read as its similar object for good or not at all
     (:mod:`gaussdet.synth.errors`); None draws each view afresh."""
-    if errors is not None:
-        return _absent_correlated(Path(scene_dir), prompts, similar, kinds, noise, jitter, seed, cameras, errors)
     scene_dir = Path(scene_dir)
-    det = Detections(list(prompts), {}, {"detector": "simulated-absent", "simulated": True, "noise": asdict(noise),
-                                         "seed": seed})
-    for cam in _cameras(scene_dir, cameras, None):
-        m = gt_instance_mask(scene_dir, cam)
-        ids, counts = np.unique(m[m >= 0], return_counts=True)
-        visible = {i: c for i, c in zip(ids.tolist(), counts.tolist()) if c >= 40}
-        w, h = cam.width, cam.height
-        rows = []
-        for pi, p in enumerate(prompts):
-            rng = np.random.default_rng([seed, zlib.crc32(cam.name.encode()), zlib.crc32(p.encode()), 2])
-            near = [i for i in similar.get(p, []) if i in visible]
-            if kinds.get(p) == "sentence":
-                if near and rng.random() < noise.sentence:  # the most similar object: the most visible one
-                    pick = max(near, key=visible.get)
-                    rows.append((_jitter(rng, _bbox(m == pick), jitter, w, h), pi, rng.uniform(0.3, 0.8)))
-                continue
-            for _ in range(rng.poisson(noise.category_boxes)):
-                if near and rng.random() < noise.lookalike:
-                    box = _jitter(rng, _bbox(m == near[int(rng.integers(len(near)))]), jitter * 2, w, h)
-                else:
-                    box = _random_box(rng, w, h)
-                rows.append((box, pi, rng.uniform(0.1, 0.45)))
-        rows = [r for r in rows if _sized(r[0])]
-        det.images[cam.name] = _detections(rows, w, h)
-    return det
-
-
-def _absent_correlated(scene_dir: Path, prompts, similar, kinds, noise: AbsentNoise, jitter: float, seed: int,
-                       cameras, errors: CorrelatedErrors) -> Detections:
-    """:func:`simulated_absent` with errors that persist across views."""
-    det = Detections(list(prompts), {}, {"detector": "simulated-absent", "simulated": True, "noise": asdict(noise),
-                                         "errors": asdict(errors), "seed": seed})
+    info = {"detector": "simulated-absent", "simulated": True, "noise": asdict(noise), "seed": seed}
+    if errors is not None:
+        info["errors"] = asdict(errors)
+    det = Detections(list(prompts), {}, info)
     objs = {o["instance"]: o for o in load_gt(scene_dir)["objects"]}
     for cam in _cameras(scene_dir, cameras, None):
         m = gt_instance_mask(scene_dir, cam)
@@ -387,24 +357,52 @@ def _absent_correlated(scene_dir: Path, prompts, similar, kinds, noise: AbsentNo
         for pi, p in enumerate(prompts):
             rng = np.random.default_rng([seed, zlib.crc32(cam.name.encode()), zlib.crc32(p.encode()), 2])
             near = [i for i in similar.get(p, []) if i in visible]
-            if kinds.get(p) == "sentence":  # read as its most similar object, for good, from similar views
-                if near:
-                    pick = max(near, key=visible.get)
-                    x = E.logit(noise.sentence) + errors.lookalike_spread * E.persistent(seed, "absent", p)
-                    x += E.view_term(errors, seed, ("absent", p), E.direction(cam, objs[pick]["position"]))
-                    if E.happens(errors, x, seed, cam.name, "absent", p):
-                        rows.append((_jitter(rng, _bbox(m == pick), jitter, w, h), pi, rng.uniform(0.3, 0.8)))
+            if kinds.get(p) == "sentence":  # the most similar object: the most visible one
+                pick = max(near, key=visible.get) if near else None
+                if pick is not None and (rng.random() < noise.sentence if errors is None else
+                                         _absent_sentence_read(errors, noise, seed, cam, p, objs[pick])):
+                    rows.append((_jitter(rng, _bbox(m == pick), jitter, w, h), pi, rng.uniform(0.3, 0.8)))
                 continue
-            for i in near:  # the look-alikes this prompt draws to, each for good
-                if E.persistent_share(seed, "hallucinating", p, i) < errors.hallucinating:
-                    x = E.lookalike_logit(errors, seed, cam, objs[i], p)
-                    if E.happens(errors, x, seed, cam.name, "hallucinate", p, i):
-                        rows.append((_jitter(rng, _bbox(m == i), jitter * 2, w, h), pi, rng.uniform(0.1, 0.45)))
-            for _ in range(rng.poisson(noise.category_boxes * (1 - noise.lookalike))):  # and at random
-                rows.append((_random_box(rng, w, h), pi, rng.uniform(0.1, 0.45)))
+            boxes = (_absent_boxes(rng, m, near, noise, jitter) if errors is None else
+                     _absent_boxes_correlated(rng, m, cam, p, near, objs, noise, jitter, seed, errors))
+            rows += [(box, pi, rng.uniform(0.1, 0.45)) for box in boxes]
         rows = [r for r in rows if _sized(r[0])]
         det.images[cam.name] = _detections(rows, w, h)
     return det
+
+
+def _absent_boxes(rng, m: np.ndarray, near: list[int], noise: AbsentNoise, jitter: float):
+    """An absent category's false boxes in one view, each drawn afresh: on look-alikes or at
+    random (a generator: its draws interleave with the scores', as they always have)."""
+    h, w = m.shape
+    for _ in range(rng.poisson(noise.category_boxes)):
+        if near and rng.random() < noise.lookalike:
+            yield _jitter(rng, _bbox(m == near[int(rng.integers(len(near)))]), jitter * 2, w, h)
+        else:
+            yield _random_box(rng, w, h)
+
+
+def _absent_boxes_correlated(rng, m: np.ndarray, cam: Camera, p: str, near: list[int], objs: dict,
+                             noise: AbsentNoise, jitter: float, seed: int, errors: CorrelatedErrors) -> list:
+    """An absent category's false boxes in one view: on the look-alikes it draws to for good
+    (a share ``errors.hallucinating`` of them), from similar viewpoints; and at random."""
+    h, w = m.shape
+    out = []
+    for i in near:
+        if E.persistent_share(seed, "hallucinating", p, i) < errors.hallucinating:
+            if E.happens(errors, E.lookalike_logit(errors, seed, cam, objs[i], p), seed, cam.name, "hallucinate", p, i):
+                out.append(_jitter(rng, _bbox(m == i), jitter * 2, w, h))
+    out += [_random_box(rng, w, h) for _ in range(rng.poisson(noise.category_boxes * (1 - noise.lookalike)))]
+    return out
+
+
+def _absent_sentence_read(errors: CorrelatedErrors, noise: AbsentNoise, seed: int, cam: Camera, p: str,
+                          pick: dict) -> bool:
+    """Whether an absent sentence is read as its most similar object ``pick`` in this view:
+    for good or hardly at all per sentence, alike from similar viewpoints."""
+    x = E.logit(noise.sentence) + errors.lookalike_spread * E.persistent(seed, "absent", p)
+    x += E.view_term(errors, seed, ("absent", p), E.direction(cam, pick["position"]))
+    return E.happens(errors, x, seed, cam.name, "absent", p)
 
 
 def simulated_multi(scene_dir: str | os.PathLike, sentences: list[str], targets: dict[str, list[int]],
