@@ -128,8 +128,12 @@ def test_fast_decoder_equals_segment_anything_decoder():
     assert index.tolist() == list(range(30))  # every mask, in grid order
     torch.testing.assert_close(logits, ref.flatten(0, 1), atol=1e-4 * ref.abs().max().item(), rtol=0)
     torch.testing.assert_close(iou, ref_iou.flatten(), atol=1e-5, rtol=0)
-    # the IoU filter: only masks at or above it come out, and nothing is lost below it
-    thr = float(ref_iou.median())
+    # the IoU filter: only masks at or above it come out, and nothing is lost below it; the
+    # threshold lies midway between two predictions, so rounding (1e-7) cannot move a mask
+    # across it (torch.median returns one of the values: that mask sat on the threshold)
+    v = ref_iou.flatten().sort().values
+    thr = float(v[14] + v[15]) / 2
+    assert float(v[15] - v[14]) > 1e-4
     index, _, iou = (torch.cat(x) for x in zip(*grid_masks(sam, feats, coords, min_iou=thr)))
     assert index.tolist() == (ref_iou.flatten() >= thr).nonzero()[:, 0].tolist() and (iou >= thr).all()
 
