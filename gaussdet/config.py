@@ -274,11 +274,9 @@ class RunConfig:
             if isinstance(grp, dict):  # written before grouping rendered the views a budget left out
                 d["grouping"] = {"feature_views": "model", **grp}
             if isinstance(d.get("query"), dict):
-                # written before view-dependent votes were carried by rank: keep what it ran
-                d["query"] = {"view_transfer": False, **d["query"]}
-            if isinstance(d.get("query"), dict):
-                # written before a sentence kept as many objects as it names: keep what it ran
-                d["query"] = {"count_objects": False, **d["query"]}
+                # written before view-dependent votes were carried by rank, or before a sentence
+                # kept as many objects as it names: keep what it ran
+                d["query"] = {"view_transfer": False, "count_objects": False, **d["query"]}
             if "preset" not in d:  # written before the defaults went beyond the paper: keep what it ran
                 if isinstance(d.get("vasd"), dict):
                     d["vasd"] = {"repair": None, **d["vasd"]}

@@ -380,6 +380,25 @@ class RunStore:
                 return None
         return out
 
+    def bbox_boxes_path(self, level: str) -> Path:
+        return self.vasd_path("bbox_boxes", level)
+
+    def save_bbox_boxes(self, level: str, boxes: np.ndarray) -> None:
+        save_npz(self.bbox_boxes_path(level), boxes=boxes)
+
+    def load_bbox_boxes(self, level: str, shape: tuple[int, int]) -> np.ndarray | None:
+        """The bbox baseline's [V, G, 4] rendered-mask boxes of ``level`` (None, reported,
+        when damaged or not of ``shape`` = (V, G))."""
+        p = self.bbox_boxes_path(level)
+        try:
+            boxes = np.load(p)["boxes"]
+            if boxes.shape != (*shape, 4):
+                raise ValueError(f"boxes of shape {boxes.shape}, the run has {shape} views x groups")
+            return boxes
+        except READ_ERRORS as e:
+            self._damaged(p, e)
+            return None
+
     # -- kNN graph -------------------------------------------------------------------------
     @property
     def knn_path(self) -> Path:

@@ -94,8 +94,8 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="carry each near view's answer to a view-dependent sentence to the view asked by its rank "
                         "among the head category's groups, left to right (default: on; off with --paper)")
     p.add_argument("--presence-threshold", type=share,
-                   help="a text is answered 'not here' when no Gaussian's score reaches this (its groups' label share "
-                        "over their largest share, background included; default: the measured operating point, "
+                   help="a text is answered 'not here' when no group, at any level, scores this (its label share "
+                        "over its largest share, background included; default: the measured operating point, "
                         "docs/benchmarks.md; --paper: 0.5, the selection threshold alone)")
     p.add_argument("--count-objects", action=argparse.BooleanOptionalAction, default=None,
                    help="a sentence that names one object ('the red mug') or n ('the two mugs') selects at most that "

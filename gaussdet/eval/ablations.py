@@ -5,9 +5,10 @@
 
 The paper's ablations (section 6 and supplementary D) are taken from the paper's
 setting: ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K instead of the
-ensemble), ``bbox`` (the "GaussDet + bbox" baseline; ``bbox-overlap``: matched at any overlap;
-``bbox-footprint``: with the valid Gaussians' extent as the group's box), ``kmeans`` (OpenGaussian-style k-means groups), ``sum-norm`` (sum-normalised group scores), the bilateral filter's
-``no-filter`` and ``sigma-<f>`` (spatial sigma f times the median 16-NN distance); and
+ensemble), ``bbox`` (the "GaussDet + bbox" baseline; ``bbox-overlap``: matched at any
+overlap; ``bbox-footprint``: with the valid Gaussians' extent as the group's box), ``kmeans``
+(OpenGaussian-style k-means groups), ``sum-norm`` (sum-normalised group scores), the
+bilateral filter's ``no-filter`` and ``sigma-<f>`` (spatial sigma f times the median 16-NN distance); and
 each choice beyond the paper alone on top of it: ``votes`` (the masks choose between a
 Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate`` /
 ``prior-soft``, ``views-<M>``, ``label-masks`` (label maps paint the detections'

@@ -21,9 +21,8 @@ from gaussdet.io.detections import Detections
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.sources import build_detector, detect, write_masks
 from gaussdet.store import array_digest, features_key
-from gaussdet.utils.atomic import save_npz
-from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.bbox import MATCH_IOU, rendered_boxes
+from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
 
@@ -198,24 +197,16 @@ class Stages:
     def _rendered_boxes(self, lv: str, stats: ViewStats) -> np.ndarray:
         """[V, G, 4] boxes of the groups' rendered masks in the statistics' views (the bbox
         baseline's), rendered once and kept in OUT (every variant on the run shares them)."""
-        path = self.store.out / "vasd" / f"bbox_boxes_{lv}.npz"
-        V, G = stats.visibility.shape
-
-        def load():
-            try:
-                b = np.load(path)["boxes"]
-                return b if b.shape == (V, G, 4) else None
-            except (OSError, KeyError, ValueError):
-                return None
-
         def make():
             cams = [self.detect_scene.camera(n) for n in stats.view_names]
             return rendered_boxes(self.scene_tensors, cams, stats.group_ids, progress=self.progress)
 
         inputs = {"gaussians": self._key("gaussians"), "cameras": self._key("detect_cameras"),
                   "groups": array_digest(stats.group_ids), "views": list(stats.view_names)}
-        return self.store.cached(f"bbox boxes ({lv})", path, inputs, self._timed("bbox_renders", make), load,
-                                 lambda b: save_npz(path, boxes=b))
+        return self.store.cached(f"bbox boxes ({lv})", self.store.bbox_boxes_path(lv), inputs,
+                                 self._timed("bbox_renders", make),
+                                 lambda: self.store.load_bbox_boxes(lv, stats.visibility.shape),
+                                 lambda b: self.store.save_bbox_boxes(lv, b))
 
     def neighbor_index(self) -> NeighborIndex:
         """The 16-NN graph of the Gaussian centres (for the bilateral filter)."""

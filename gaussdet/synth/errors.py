@@ -38,8 +38,8 @@ FEATURES = 16  # random Fourier features of the viewpoint term
 class CorrelatedErrors:
     """Parameters of errors that persist across views (every one a logit offset or a share).
 
-    Chosen, then calibrated on the ``calibrated`` preset against the paper's own ablations
-    (docs/evaluation.md); a preset records the values it uses in gt/scene.json."""
+    Chosen, not yet calibrated against the paper's own ablations (#39; a first look in
+    docs/benchmarks.md); a scene records the values it uses in gt/scene.json."""
 
     hardness: float = 1.2  # std of an object's persistent miss logit
     view_smooth: float = 1.0  # std of the smooth viewpoint term (every kind of error)
@@ -59,26 +59,30 @@ def logit(p: float) -> float:
     return float(np.log(p / (1 - p)))
 
 
+def _stream(seed: int, key: tuple, tag: int) -> np.random.Generator:
+    """The generator of ``key`` (ints as they are, anything else by its CRC-32) under the
+    scene's seed; ``tag`` keeps the kinds of draw apart."""
+    return np.random.default_rng([seed] + [k if isinstance(k, int) else zlib.crc32(str(k).encode()) for k in key]
+                                 + [tag])
+
+
 def persistent(seed: int, *key) -> float:
     """A standard normal fixed by the scene's seed and ``key`` (an instance, a prompt...),
     the same in every view."""
-    parts = [seed] + [k if isinstance(k, int) else zlib.crc32(str(k).encode()) for k in key] + [11]
-    return float(np.random.default_rng(parts).standard_normal())
+    return float(_stream(seed, key, 11).standard_normal())
 
 
 def persistent_share(seed: int, *key) -> float:
     """A uniform in [0, 1) fixed by the scene's seed and ``key``: a decision made once for
     every view (whether a sentence is misread, which object stands in for it)."""
-    parts = [seed] + [k if isinstance(k, int) else zlib.crc32(str(k).encode()) for k in key] + [19]
-    return float(np.random.default_rng(parts).random())
+    return float(_stream(seed, key, 19).random())
 
 
 def view_term(errors: CorrelatedErrors, seed: int, key: tuple, direction: np.ndarray) -> float:
     """The smooth viewpoint term of ``key`` (an object, or an object and a prompt) seen along
     ``direction`` (unit, object to camera): std ``view_smooth``, correlation
     exp(-|d1 - d2|^2 / 2 view_scale^2) between two directions."""
-    parts = [seed] + [k if isinstance(k, int) else zlib.crc32(str(k).encode()) for k in key] + [13]
-    rng = np.random.default_rng(parts)
+    rng = _stream(seed, key, 13)
     omega = rng.standard_normal((FEATURES, 3)) / errors.view_scale
     phase = rng.uniform(0, 2 * np.pi, FEATURES)
     return float(errors.view_smooth * np.sqrt(2.0 / FEATURES) * np.cos(omega @ direction + phase).sum())
@@ -125,7 +129,5 @@ def lookalike_logit(errors: CorrelatedErrors, seed: int, cam, obj: dict, prompt:
 def happens(errors: CorrelatedErrors, x: float, seed: int, cam_name: str, *key) -> bool:
     """Whether an error of logit ``x`` happens in the view ``cam_name``: ``x`` plus the view's
     own logistic noise (scale ``independent``, drawn for ``key``) above 0."""
-    parts = [seed, zlib.crc32(cam_name.encode())] + [k if isinstance(k, int) else zlib.crc32(str(k).encode())
-                                                      for k in key] + [17]
-    u = float(np.random.default_rng(parts).random())
+    u = float(_stream(seed, (zlib.crc32(cam_name.encode()), *key), 17).random())
     return x + errors.independent * logit(u) > 0

@@ -85,8 +85,8 @@ def bbox_baseline(stats: ViewStats, det: Detections, boxes: np.ndarray | None = 
     its box (``boxes`` [V, G, 4], NaN where it has none: the rendered mask's box,
     :func:`gaussdet.vasd.bbox.rendered_boxes`; None: the statistics' footprint boxes) is
     matched to the detection of highest IoU, whose label is the group's vote there (no vote
-    where no detection overlaps it by more than ``min_iou``); the distribution is the vote histogram over views
-    (majority vote). There is no background class: that is the baseline's weakness the
+    where no detection overlaps it by more than ``min_iou``); the distribution is the vote
+    histogram over views (majority vote). There is no background class: that is the baseline's weakness the
     paper measures."""
 
     C = len(det.prompts)

@@ -200,7 +200,14 @@ def test_the_bbox_baseline_runs_from_rendered_masks_once_a_run(tmp_path, monkeyp
     sel = pipe.query(obj["category"]).gaussians
     assert sel[inst == obj["instance"]].mean() > 0.5
     calls = []
+    real = stages.rendered_boxes
     monkeypatch.setattr(stages, "rendered_boxes", lambda *a, **k: calls.append(1))
     again = Pipeline(pipe.scene, replace(pipe.config, label_assignment="bbox-overlap"), out, progress=False,
-                     record=False)
-    assert again.answer(obj["category"]).selected.any() and not calls
+                     record=False)  # a variant on the run, as eval.ablations answers it
+    assert again.answer_queries(save_vasd=False)[obj["category"]].selected.any() and not calls
+    # a damaged file is rendered again, not a crash
+    (out / "vasd" / "bbox_boxes_0.npz").write_bytes(b"not an npz")
+    monkeypatch.setattr(stages, "rendered_boxes", lambda *a, **k: calls.append(1) or real(*a, **k))
+    third = Pipeline(pipe.scene, pipe.config, out, progress=False, record=False)
+    r = third.answer_queries(save_vasd=False)[obj["category"]]
+    assert r.selected[inst == obj["instance"]].mean() > 0.5 and calls == [1]
