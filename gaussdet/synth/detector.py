@@ -40,7 +40,7 @@ class SimulatedDetector(Detector):
         self.scene_dir = Path(scene_dir)
         self.cameras = {c.name: c for c in (scene_cameras(self.scene_dir) if cameras is None else cameras)}
         self.gt = load_gt(self.scene_dir)
-        self.noise = DetectorNoise(**{**self.gt.get("detector_noise", {}), **noise})  # the preset's, then the caller's
+        self.noise = self._recorded(DetectorNoise, "detector_noise", noise)  # the preset's, then the caller's
         self.referring = dict(self.gt.get("referring_noise", {}))
         self.seed = seed
         self._refs = {e["sentence"] for e in self.gt["referring"]}
@@ -48,20 +48,29 @@ class SimulatedDetector(Detector):
         self._by_cat: dict[str, list[int]] = {}  # category -> its instances
         for o in self.gt["objects"]:
             self._by_cat.setdefault(o["category"], []).append(o["instance"])
-        self.absent = AbsentNoise(**self.gt.get("absent_noise", {}))
+        self.absent = self._recorded(AbsentNoise, "absent_noise")
         cfg = {"scene": str(self.scene_dir.resolve()), "seed": seed, "noise": self.noise.__dict__}
         if self.referring:  # (absent for the presets with default noise: their cache keys stay)
             cfg["referring_noise"] = self.referring
-        self.mask_noise = MaskDetectorNoise(**self.gt.get("mask_detector_noise", {})) if self.MASKS else None
+        self.mask_noise = self._recorded(MaskDetectorNoise, "mask_detector_noise") if self.MASKS else None
         if self.MASKS:
             cfg["mask_noise"] = self.mask_noise.__dict__
         if self.gt.get("absent_noise"):  # (absent for the presets with the defaults: their cache keys stay)
             cfg["absent_noise"] = self.absent.__dict__
         # errors that persist across views (a scene made with them; gaussdet.synth.errors), else None
-        self.errors = CorrelatedErrors(**self.gt["errors"]) if self.gt.get("errors") is not None else None
+        self.errors = self._recorded(CorrelatedErrors, "errors") if self.gt.get("errors") is not None else None
         if self.errors is not None:
             cfg["errors"] = self.errors.__dict__
         super().__init__(self.NAME, cfg, simulated=True, per_prompt=True)
+
+    def _recorded(self, cls, key: str, over: dict | None = None):
+        """``cls`` built from the parameters gt/scene.json records under ``key`` (then
+        ``over``); a one-line error naming the file when they do not fit it."""
+        try:
+            return cls(**{**self.gt.get(key, {}), **(over or {})})
+        except TypeError as e:
+            raise GaussDetError(f"'{key}' does not fit {cls.__name__} ({e})", self.scene_dir / "gt" / "scene.json") \
+                from None
 
     def kind(self, prompt: str) -> tuple[str, list[int]]:
         """How the simulation answers ``prompt``: (``category`` | ``referring`` | ``multi`` |

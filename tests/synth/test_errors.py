@@ -101,3 +101,20 @@ def test_scenes_without_correlated_errors_keep_their_detections(scenes):
     assert any(not np.array_equal(a.images[k].boxes, c.images[k].boxes) for k in a.images)
     with pytest.raises(ValueError, match="errors must be"):
         make_scene("tiny", 0, errors="sometimes")
+
+
+def test_recorded_parameters_that_do_not_fit_are_one_line_naming_the_file(scenes, tmp_path):
+    import shutil
+
+    from gaussdet.errors import GaussDetError
+    from gaussdet.synth.detector import SimulatedDetector
+
+    sd = tmp_path / "scene"
+    shutil.copytree(scenes["correlated"], sd)
+    gt = json.loads((sd / "gt" / "scene.json").read_text())
+    assert SimulatedDetector(sd).errors == CorrelatedErrors(**gt["errors"])
+    gt["errors"]["sometimes"] = 1
+    (sd / "gt" / "scene.json").write_text(json.dumps(gt))
+    with pytest.raises(GaussDetError, match=r"'errors' does not fit CorrelatedErrors") as e:
+        SimulatedDetector(sd)
+    assert "scene.json" in str(e.value) and "\n" not in str(e.value)
