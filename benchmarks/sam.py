@@ -15,7 +15,12 @@ again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds
 and every kept mask matches with IoU >= 0.99. Also times the image encoder alone, and ``masks_update``
 vectorised against the pair-by-pair loop it replaced. Prints one JSON object.
 
-    python benchmarks/sam.py [--threads 2] [--models vit_b] [--grid 32]
+SAM 2 (``--models sam2_tiny sam2_large``, any of tiny, small, base-plus, large): the generator
+of ``gaussdet masks --source sam2`` (transformers' ``Sam2Model`` at the released size, random
+weights shaped the same way, the same thresholds), seconds an image and its encoder alone;
+it has no other implementation here to compare masks with.
+
+    python benchmarks/sam.py [--threads 2] [--models vit_b vit_h sam2_tiny sam2_large] [--grid 32]
 """
 
 from __future__ import annotations
@@ -51,6 +56,57 @@ def shaped(sam):
             mlp.layers[-1].weight.mul_(400.0)
         sam.prompt_encoder.pe_layer.positional_encoding_gaussian_matrix.mul_(30.0)
     return sam.eval()
+
+
+# SAM 2 / 2.1's Hiera image encoders (sam2.1_hiera_*.yaml of facebookresearch/sam2): embed dim,
+# heads, blocks a stage, global-attention blocks, windows a stage, window background size
+HIERA = {"tiny": (96, 1, [1, 2, 7, 2], [5, 7, 9], [8, 4, 14, 7], [7, 7]),
+         "small": (96, 1, [1, 2, 11, 2], [7, 10, 13], [8, 4, 14, 7], [7, 7]),
+         "base-plus": (112, 2, [2, 3, 16, 3], [12, 16, 20], [8, 4, 14, 7], [14, 14]),
+         "large": (144, 2, [2, 6, 36, 4], [23, 33, 43], [8, 4, 16, 8], [7, 7])}
+
+
+def sam2_model(size: str):
+    """A randomly initialised transformers Sam2Model of a released size, its masks made
+    stable as ``shaped`` does for SAM, and its processor (SAM 2's defaults: 1024 px)."""
+    from transformers import Sam2Config, Sam2ImageProcessor, Sam2Model, Sam2Processor
+
+    e, h, blocks, glob, windows, bkg = HIERA[size]
+    cfg = Sam2Config(vision_config=dict(
+        backbone_config=dict(model_type="sam2_hiera_det_model", hidden_size=e, num_attention_heads=h,
+                             blocks_per_stage=blocks, embed_dim_per_stage=[e, 2 * e, 4 * e, 8 * e],
+                             num_attention_heads_per_stage=[h, 2 * h, 4 * h, 8 * h], window_size_per_stage=windows,
+                             global_attention_blocks=glob, window_positional_embedding_background_size=bkg),
+        backbone_channel_list=[8 * e, 4 * e, 2 * e, e]))
+    torch.manual_seed(0)
+    model = Sam2Model(cfg).eval()
+    with torch.no_grad():
+        for mlp in model.mask_decoder.output_hypernetworks_mlps:
+            mlp.proj_out.weight.mul_(1e6)  # random logits are ~1e-4
+        model.shared_image_embedding.positional_embedding.mul_(30.0)
+    return model, Sam2Processor(image_processor=Sam2ImageProcessor())
+
+
+def time_sam2(size: str, grid: int, img: np.ndarray) -> dict:
+    """Seconds an image of ``gaussdet masks --source sam2``'s generator (the encoder alone too)."""
+    from gaussdet.masks.sam2 import sam2_segmenter
+
+    model, proc = sam2_model(size)
+    sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=2),
+                   update=LOWERED_UPDATE)(img)  # warm-up: a 2x2 grid
+    seg = sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=grid),
+                         update=LOWERED_UPDATE)
+    t = time.perf_counter()
+    layers, _ = seg(img)
+    total = time.perf_counter() - t
+    px = proc(images=img, return_tensors="pt")["pixel_values"]
+    with torch.no_grad():
+        t = time.perf_counter()
+        model.get_image_embeddings(px)
+        t_enc = time.perf_counter() - t
+    return {"seconds_per_image": round(total, 1), "encoder_s": round(t_enc, 1),
+            "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 1),
+            "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), layers)}}
 
 
 def same_masks(a, b) -> tuple[bool, float]:
@@ -101,14 +157,16 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--models", nargs="+", default=["vit_b"], choices=["vit_b", "vit_l", "vit_h"])
+    ap.add_argument("--models", nargs="+", default=["vit_b"],
+                    choices=["vit_b", "vit_l", "vit_h", *(f"sam2_{s}" for s in HIERA)])
     ap.add_argument("--grid", type=int, default=SETTINGS["points_per_side"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     h, w = 728, 986
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-    models = {name: time_model(name, args.grid, img) for name in args.models}
+    models = {name: time_sam2(name[5:], args.grid, img) if name.startswith("sam2_") else
+              time_model(name, args.grid, img) for name in args.models}
     masks = np.zeros((300, h // 4, w // 4), bool)  # LangSplat segments at 1080p at most; a quarter here for time
     for i in range(len(masks)):
         y0, x0 = rng.integers(0, masks.shape[1] - 20), rng.integers(0, masks.shape[2] - 20)
@@ -125,7 +183,7 @@ def main() -> None:
         "image": [w, h], "grid": f"{args.grid}x{args.grid} points, 3 masks each",
         "thresholds": {"settings": {k: v for k, v in LOWERED.items() if k != "points_per_side"},
                        "update": LOWERED_UPDATE},
-        "models": models, "same_masks": all(m["same_masks"] for m in models.values()),
+        "models": models, "same_masks": all(m["same_masks"] for m in models.values() if "same_masks" in m),
         "masks_update_300_masks": {"vectorised_s": round(t_vec, 3), "pairwise_loop_s": round(t_loop, 3),
                                    "speedup": round(t_loop / max(t_vec, 1e-9), 1), "same_result": bool((a == b).all())
                                    and len(a) == len(b)},

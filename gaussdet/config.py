@@ -45,7 +45,7 @@ from gaussdet.vasd.repair import RepairConfig
 from gaussdet.vasd.stats import VASDConfig
 from gaussdet.views.generate import GenerateConfig
 
-MASK_SOURCES = ("sam", "classical", "simulated")
+MASK_SOURCES = ("sam", "sam2", "classical", "simulated")
 LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")
 PRESETS = ("default", "paper")
 API_KEY_ENV = "GAUSSDET_API_KEY"
@@ -55,7 +55,8 @@ REPORT_KEY = "input_report"  # what the run found in its inputs (run.json only; 
 @dataclass(frozen=True)
 class MaskConfig:
     """2D instance masks: ``path`` (a folder of LangSplat ``<view>_s.npy``) or a ``source``
-    to make them (``sam`` with ``checkpoint``/``model_type``/``device``, ``classical``,
+    to make them (``sam`` with ``checkpoint``/``model_type``/``device``, ``sam2`` with
+    ``checkpoint`` a transformers model folder or hub name, ``classical``,
     or ``simulated`` from a synthetic scene's ground truth, a measuring instrument)."""
 
     path: str | None = None
@@ -66,7 +67,7 @@ class MaskConfig:
 
     def __post_init__(self):
         if self.source is not None and self.source not in MASK_SOURCES:
-            raise ConfigError(f"unknown mask source '{self.source}' (sam, classical or simulated)")
+            raise ConfigError(f"unknown mask source '{self.source}' (sam, sam2, classical or simulated)")
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from gaussdet.io.scene import Scene, SceneConfig, open_scene
 from gaussdet.masks.classical import classical_masks
 from gaussdet.masks.langsplat import write_mask_files
 from gaussdet.masks.sam import sam_segmenter
+from gaussdet.masks.sam2 import sam2_segmenter
 from gaussdet.sources import build_detector, check_mask_source
 from gaussdet.utils.threads import set_threads
 
@@ -60,7 +61,7 @@ class DetectWorker:
 
 
 class MaskWorker:
-    """One mask model (SAM, or the classical segmenter), loaded once, writing ``_s.npy``."""
+    """One mask model (SAM, SAM 2, or the classical segmenter), loaded once, writing ``_s.npy``."""
 
     def __init__(self, scene: SceneConfig, masks: MaskConfig, seed: int, threads: int | None):
         set_threads(threads)
@@ -70,6 +71,8 @@ class MaskWorker:
             check_mask_source(self.scene, masks, images=False)  # the driver checked the images; the weights load here
             if masks.source == "sam":
                 self.segment_image = sam_segmenter(masks.checkpoint, masks.model_type, masks.device)
+            elif masks.source == "sam2":
+                self.segment_image = sam2_segmenter(masks.checkpoint, masks.device)
             else:
                 self.segment_image = lambda img: (classical_masks(img), img.shape[:2])
         except GaussDetError as e:
@@ -173,8 +176,8 @@ def write_masks_ray(scene: Scene, masks: MaskConfig, out_dir: str | Path, addres
                     cpus: float = 1.0, seed: int = 0, batch: int = 4, progress: bool = True) -> Path:
     """``<view>_s.npy`` of every view missing one, in batches of ``batch`` views spread
     over ``workers`` Ray actors (``sam`` or ``classical``)."""
-    if masks.source not in ("sam", "classical"):
-        raise GaussDetError(f"--ray spreads the sam and classical mask sources, not '{masks.source}'")
+    if masks.source not in ("sam", "sam2", "classical"):
+        raise GaussDetError(f"--ray spreads the sam, sam2 and classical mask sources, not '{masks.source}'")
     if scene.source is None:
         raise GaussDetError("--ray needs a scene opened from files (each worker reads it)")
     _check_workers(workers, cpus)

@@ -18,6 +18,7 @@ from gaussdet.io.detections import Detections
 from gaussdet.io.scene import Scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
+from gaussdet.masks.sam2 import check_sam2, write_sam2_masks
 from gaussdet.synth.sources import load_gt, simulated_masks
 from gaussdet.utils.log import Messages
 
@@ -38,6 +39,10 @@ def check_mask_source(scene: Scene, cfg: MaskConfig, images: bool = True) -> Non
             raise GaussDetError("SAM checkpoint not found", cfg.checkpoint)
         if images:
             scene.check_images()
+    elif cfg.source == "sam2":
+        check_sam2(cfg.checkpoint)
+        if images:
+            scene.check_images()
     elif cfg.source == "classical":
         if images:
             scene.check_images()
@@ -54,7 +59,9 @@ def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress:
     if cfg.source == "sam":
         return write_sam_masks(scene, out_dir, checkpoint=cfg.checkpoint, model_type=cfg.model_type,
                                device=cfg.device, progress=progress)
-    raise GaussDetError("no mask source given (sam, classical or simulated)")
+    if cfg.source == "sam2":
+        return write_sam2_masks(scene, out_dir, model=cfg.checkpoint, device=cfg.device, progress=progress)
+    raise GaussDetError("no mask source given (sam, sam2, classical or simulated)")
 
 
 def resolve_device(device: str) -> torch.device:

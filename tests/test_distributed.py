@@ -57,7 +57,7 @@ def test_masks_on_a_ray_pool_equal_one_process(scene, tmp_path):
 def test_ray_errors_are_one_line(scene, tmp_path):
     r = subprocess.run([sys.executable, "-m", "gaussdet", "masks", str(scene), "--source", "simulated", "--out",
                         str(tmp_path / "m"), "--ray", "local"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--ray spreads the sam and classical mask sources" in r.stderr
+    assert r.returncode == 2 and "--ray spreads the sam, sam2 and classical mask sources" in r.stderr
     r = subprocess.run([sys.executable, "-m", "gaussdet", "detect", str(scene), "--detector", "simulated",
                         "--prompts", "bottle", "--out", str(tmp_path / "d.json"), "--ray", "local", "--workers", "0"],
                        capture_output=True, text=True)

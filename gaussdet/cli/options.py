@@ -24,7 +24,7 @@ DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "qwen3", "qw
                   "simulated-masks", "yolo-world")
 SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
-MASK_SOURCES = ("sam", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
+MASK_SOURCES = ("sam", "sam2", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
 LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")  # = gaussdet.config.LABEL_ASSIGNMENTS (tested)
 SAM_MODELS = ("vit_h", "vit_l", "vit_b")
 SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"

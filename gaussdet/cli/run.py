@@ -42,7 +42,8 @@ def run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--masks", help="folder of <view>_s.npy")
     p.add_argument("--mask-source", choices=MASK_SOURCES, help="make the masks here")
-    p.add_argument("--checkpoint", help="SAM checkpoint (with --mask-source sam)")
+    p.add_argument("--checkpoint", help="SAM checkpoint (--mask-source sam); SAM 2's model folder or hub name "
+                   "(--mask-source sam2, default facebook/sam2.1-hiera-large)")
     p.add_argument("--model-type", default="vit_h", choices=SAM_MODELS, help="SAM model")
     p.add_argument("--groups", help="groups.npz, .npy of group ids, or a LaGa / OpenGaussian model folder")
     p.add_argument("--detections", help="COCO detections of the labels")

@@ -18,7 +18,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output folder of <view>_s.npy")
     p.add_argument("--source", default="classical", choices=MASK_SOURCES)
     p.add_argument("--import", dest="import_dir", help="an existing language_features/ folder (LangSplat/LaGa/OpenGaussian)")
-    p.add_argument("--checkpoint", help="SAM checkpoint file (sam_vit_h_4b8939.pth)")
+    p.add_argument("--checkpoint", help="SAM checkpoint file (sam_vit_h_4b8939.pth); SAM 2's model folder or hub "
+                   "name (--source sam2, default facebook/sam2.1-hiera-large)")
     p.add_argument("--model-type", default="vit_h", choices=SAM_MODELS)
     device_option(p)
     ray_options(p)

@@ -15,9 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import ImageDetections
-from gaussdet.utils.torch_pair import pair_problem
 
 
 class Detected(NamedTuple):
@@ -105,21 +103,3 @@ def request_bound_line(detector: Detector, n_images: int, prompts: list[str]) ->
     n = n_images * (len(prompts) if detector.per_prompt else 1)
     return (f"{n} requests, {detector.concurrency} in flight: at most {detector.request_bound():.0f} s each "
             f"({detector.retries + 1} tries of {detector.timeout:g} s), {detector.time_bound(n):.0f} s in all")
-
-
-def load_pretrained(title: str, model: str, load):
-    """Run ``load()`` (the transformers ``from_pretrained`` calls of one backend) and turn
-    a missing package or an unreadable model into one line that names the model."""
-    try:
-        import transformers  # noqa: F401  (optional dependency)
-    except ImportError:
-        raise GaussDetError(f"the {title} detector needs transformers: pip install 'gaussdet[detectors]'") from None
-    try:
-        return load()
-    except (ImportError, RuntimeError) as e:
-        if "torchvision" not in str(e) and getattr(e, "name", None) != "torchvision":
-            raise
-        raise GaussDetError(pair_problem() or f"the {title} processor needs torchvision, the build paired with "
-                            f"your torch: see the README's install matrix ({e})") from None
-    except (OSError, ValueError) as e:
-        raise GaussDetError(f"cannot load {title} from '{model}' ({type(e).__name__}: {e})") from None

@@ -9,7 +9,8 @@ import torch
 from PIL import Image
 
 from gaussdet.boxes import classwise_nms
-from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes, load_pretrained
+from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes
+from gaussdet.utils.hf import load_pretrained
 from gaussdet.errors import GaussDetError
 
 

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes, load_pretrained
+from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes
+from gaussdet.utils.hf import load_pretrained
 from gaussdet.errors import GaussDetError
 
 # Supplementary B, verbatim.

@@ -43,7 +43,7 @@ class ViewsStage:
     def _needs_images(self) -> bool:
         c = self.config
         masks = self._groups is None and not c.grouping.given and not c.masks.path and c.masks.source in ("sam",
-                                                                                                        "classical")
+                                                                                                        "sam2", "classical")
         return masks or bool(c.detector.name and c.detector.name not in SIMULATED_DETECTORS)
 
     def generation_config(self) -> GenerateConfig:

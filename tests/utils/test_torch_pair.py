@@ -43,8 +43,8 @@ def test_installed_pair_imports():
 
 def test_loader_turns_a_broken_torchvision_into_one_line():
     pytest.importorskip("transformers")
-    from gaussdet.detect.base import load_pretrained
     from gaussdet.errors import GaussDetError
+    from gaussdet.utils.hf import load_pretrained
 
     def load():
         raise RuntimeError("operator torchvision::nms does not exist")
