@@ -15,6 +15,7 @@ from gaussdet.detect.registry import SIMULATED_DETECTORS
 from gaussdet.errors import about
 from gaussdet.io.scene import Scene
 from gaussdet.pipeline.checks import KINDS, prompts_of
+from gaussdet.pipeline.costs import CPU, detector_cost, duration, mask_cost
 from gaussdet.store import digest
 from gaussdet.views import GenerateConfig, ViewSelection, ViewsConfig, choose_views, generate_views, render_images
 from gaussdet.views import generate as views_generate
@@ -173,17 +174,30 @@ class ViewsStage:
         return model, masks, detect
 
     def plan(self) -> str:
-        """One line: how many images each model is run on (a run's cost is its model calls)."""
+        """One line: how many images each model is run on, how many calls that makes and what
+        they cost on the CPU the project measured them on (a run's cost is its model calls)."""
         c, total = self.config, len(self.scene.cameras)
         n, nm, nd = (len(s.cameras) for s in self._model_scenes())
         parts = [f"{n} of {total} views to the models" if nm == nd else
                  f"{n} of {total} views to the models ({nm} to the mask source, {nd} to the detector)"]
+        seconds = 0.0
         if not c.grouping.given and self._groups is None and not c.masks.path:
-            parts.append(f"{c.masks.source} masks on {nm} images")
+            cost = mask_cost(c.masks.source, c.masks.model_type, c.masks.checkpoint)
+            parts.append(f"{c.masks.source} masks on {nm} images" + ("" if cost is None else
+                                                                     f" (~{duration(cost.total(nm, 1))})"))
+            seconds += 0 if cost is None else cost.total(nm, 1)
+        cost = detector_cost(c.detector.name)
         for kind in KINDS:
             prompts = prompts_of(c, kind)
             if prompts and self.given.get(kind) is None and c.detector.name:
-                # Qwen2.5-VL: one call per image and prompt; open-set detectors batch the prompts
-                parts.append(f"detector {c.detector.name} on {nd} images for {len(prompts)} "
-                             f"{'label' if kind == 'labels' else 'sentence'} prompt{'s' * (len(prompts) != 1)}")
-        return "plan: " + "; ".join(parts)
+                what = (f"detector {c.detector.name} on {nd} images for {len(prompts)} "
+                        f"{'label' if kind == 'labels' else 'sentence'} prompt{'s' * (len(prompts) != 1)}")
+                if cost is not None:
+                    calls = cost.calls(nd, len(prompts))
+                    what += f" ({calls} call{'s' * (calls != 1)}, ~{duration(cost.total(nd, len(prompts)))})"
+                    seconds += cost.total(nd, len(prompts))
+                parts.append(what)
+        line = "plan: " + "; ".join(parts)
+        if seconds:  # measured by benchmarks/cost.py; a GPU is far faster
+            line += f"; model time on {CPU}: ~{duration(seconds)}"
+        return line

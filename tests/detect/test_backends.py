@@ -8,6 +8,7 @@ import pytest
 from gaussdet.detect import make_detector
 from gaussdet.detect.qwen import PROMPT, map_boxes, parse_qwen_reply, qwen_prompt, shuffled, smart_resize
 from gaussdet.errors import GaussDetError
+from gaussdet.pipeline.costs import DETECTOR_CALLS, duration
 from tests.detect import tiny_models
 from tests.helpers import send_body, serve
 
@@ -95,7 +96,7 @@ def test_qwen_tiny_model_real_path():
 
 
 @pytest.mark.models
-def test_qwen3_tiny_model_from_a_local_path_end_to_end(tmp_path):
+def test_qwen3_tiny_model_from_a_local_path_end_to_end(tmp_path, capsys):
     """#40: Qwen3-VL through transformers (a tiny random model saved to a folder, the real
     Qwen3VLProcessor and generate), its 0-1000 boxes mapped to pixels, and a run on a scene
     with --detector qwen3 writing the usual OUT layout."""
@@ -107,7 +108,13 @@ def test_qwen3_tiny_model_from_a_local_path_end_to_end(tmp_path):
     det.generate = lambda img, t: ('[{"bbox_2d": [0, 0, 500, 1000]}]', input_hw)  # half the width, the full height
     d, _ = det.detect(image(70, 90), ["mug"], "f")
     np.testing.assert_allclose(d.boxes, [[0, 0, 45, 70]], atol=1e-4)
+    assert det.per_prompt == DETECTOR_CALLS["qwen3"].per_prompt_calls  # the cost table counts its calls
+    capsys.readouterr()
     _run_with(tmp_path, "qwen3", path, "--max-new-tokens", "4")
+    # #41: the plan line prices the calls before the first one: 3 views x 2 labels
+    s = DETECTOR_CALLS["qwen3"].seconds
+    assert (f"detector qwen3 on 3 images for 2 label prompts (6 calls, ~{duration(6 * s)}); model time on a "
+            f"2-core CPU: ~{duration(6 * s)}") in capsys.readouterr().out
 
 
 def _run_with(tmp_path, detector: str, model, *options) -> dict:
@@ -133,7 +140,7 @@ def test_owlv2_tiny_model_from_local_path(tmp_path):
     det = make_detector("owlv2", model=str(path), threshold=0.0)
     with pytest.warns(UserWarning, match="truncated"):
         d, _ = det.detect(image(50, 70), ["a red mug", "the apple on top of the blue book next to the bowl"])
-    assert len(d) > 0 and d.boxes.shape[1] == 4
+    assert len(d) > 0 and d.boxes.shape[1] == 4 and det.per_prompt == DETECTOR_CALLS["owlv2"].per_prompt_calls
     assert (d.boxes[:, [0, 2]] <= 70).all() and (d.boxes[:, [1, 3]] <= 50).all() and (d.boxes >= 0).all()
     assert set(d.labels.tolist()) <= {0, 1} and np.isfinite(d.scores).all()
     # class-wise NMS: no two kept boxes of a class overlap more than the IoU threshold
@@ -152,6 +159,7 @@ def test_grounding_dino_tiny_model_from_local_path(tmp_path):
     det = make_detector("grounding-dino", model=str(path), threshold=0.0, text_threshold=0.0)
     d, _ = det.detect(image(60, 90), ["red mug", "toy car"])
     assert d.boxes.shape[1] == 4 and set(d.labels.tolist()) <= {0, 1}
+    assert det.per_prompt == DETECTOR_CALLS["grounding-dino"].per_prompt_calls
     assert det.match("Red Mug", ["red mug", "toy car"]) == 0 and det.match("zzz", ["red mug"]) == -1
 
 
@@ -228,6 +236,7 @@ def test_sam3_tiny_model_masks_as_detections_end_to_end(tmp_path):
     d, dropped = det.detect(img, ["red mug", "book"], "f")
     assert len(d) == 16 and set(d.labels.tolist()) == {0, 1} and not dropped  # 8 queries a prompt, none below 0
     assert d.masks is not None and len(d.masks) == len(d) and all(m["size"] == [60, 80] for m in d.masks)
+    assert det.per_prompt == DETECTOR_CALLS["sam3"].per_prompt_calls
     proc, model = transformers.Sam3Processor.from_pretrained(path), transformers.Sam3Model.from_pretrained(path)
     with torch.no_grad():
         out = model(**proc(images=Image.fromarray(img), text="red mug", return_tensors="pt"))

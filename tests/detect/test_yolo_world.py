@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from gaussdet.detect.hf_open import YoloWorldDetector
+from gaussdet.pipeline.costs import DETECTOR_CALLS
 
 pytestmark = pytest.mark.models
 
@@ -32,6 +33,7 @@ def test_yolo_world_through_ultralytics(monkeypatch):
     d, dropped = det.detect(np.zeros((96, 128, 3), np.uint8), prompts)
     assert d.boxes.shape[1] == 4 and (d.width, d.height) == (128, 96) and isinstance(dropped, dict)
     assert len(d.labels) == len(d.scores) == len(d.boxes)
+    assert det.per_prompt == DETECTOR_CALLS["yolo-world"].per_prompt_calls  # the cost table counts its calls
     if missing:
         pytest.skip(f"YOLO-World's text encoder (ultralytics' CLIP fork from GitHub, and its weights) cannot be "
                     f"had offline, so set_classes was not run; the model built from its yaml and predict ran "
