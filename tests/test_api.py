@@ -94,7 +94,7 @@ def test_run_config_validates(kw, msg):
     (lambda: gaussdet.GroupingConfig(method="dbscan"), "unknown grouping method"),
     (lambda: gaussdet.DetectorConfig(name="yolo-v99"), "unknown detector"),
     (lambda: gaussdet.DetectorConfig(name="qwen-openai", timeout=0), "timeout"),
-    (lambda: gaussdet.MaskConfig(source="sam2"), "unknown mask source"),
+    (lambda: gaussdet.MaskConfig(source="sam9"), "unknown mask source"),
     (lambda: gaussdet.SceneConfig("s", downscale=0), "downscale"),
     (lambda: RunConfig.from_dict({"labels": ["a"], "vasd": {"kz": [1]}}), "unknown option 'config.vasd.kz'"),
 ])
