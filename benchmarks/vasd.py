@@ -19,7 +19,9 @@ scene with the other groups' opacities zeroed. All three give the same visibilit
 label-maps: the same with the SIMULATED mask detector (``simulated-masks``: each detection
 an instance mask with edge noise, its box the mask's box): the defaults and the paper's
 setting (boxes, both), and label maps from masks on each (``label-masks`` on the paper's
-setting, ``gaussdet+label-masks``).
+setting, ``gaussdet+label-masks``), then with every box without a mask (the sentences')
+refined to one by the SIMULATED refiner (``refine-masks``, ``gaussdet+refine-masks``:
+``--refine-masks``); ``--variants`` answers only those.
 latency: score + threshold + min-max + bilateral filter for one query over 1M Gaussians
 with 2,000 groups (70% background-dominated, the rest one dominant class each), median of 20 (the neighbour graph is built once, timed separately).
 """
@@ -375,7 +377,7 @@ def main() -> None:
         from gaussdet.eval.ablations import LABEL_MAP_VARIANTS
 
         res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep, "simulated-masks",
-                           LABEL_MAP_VARIANTS))
+                           tuple(args.variants.split(",")) if args.variants else LABEL_MAP_VARIANTS))
     elif args.part == "collect":
         if not args.keep:
             raise SystemExit("--part collect needs --keep DIR (the quality run's folder)")

@@ -33,7 +33,7 @@ import typing
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from gaussdet.detect.registry import ENDPOINT_DETECTORS, check_detector_name
+from gaussdet.detect.registry import ENDPOINT_DETECTORS, REFINERS, check_detector_name
 from gaussdet.errors import ConfigError, GaussDetError
 from gaussdet.grouping.build import GroupingConfig
 from gaussdet.io.scene import SceneConfig
@@ -96,6 +96,8 @@ class DetectorConfig:
     batch_size: int | None = None
     detections: str | None = None
     referring_detections: str | None = None
+    refine_masks: str = "off"  # boxes without masks made masks by a promptable segmenter (gaussdet.detect.refine)
+    refine_model: str | None = None  # its model folder or hub name (None: the refiner's default)
 
     _constraints = {"timeout": Real(0, closed="neither", unit="seconds"), "retries": Integer(0),
                     "concurrency": Integer(1, none="None (the backend's)"),
@@ -106,6 +108,8 @@ class DetectorConfig:
         if self.name is not None:
             check_detector_name(self.name)
         validate(self, self._constraints)
+        if self.refine_masks not in REFINERS:
+            raise ConfigError(f"refine_masks must be one of {', '.join(REFINERS)}, got '{self.refine_masks}'")
 
     def options(self) -> dict:
         """Keyword options for ``make_detector`` (the backend's defaults where None)."""
@@ -174,6 +178,8 @@ class RunConfig:
         if self.label_assignment not in LABEL_ASSIGNMENTS:
             raise ConfigError(f"label_assignment must be one of {', '.join(LABEL_ASSIGNMENTS)}, "
                               f"got '{self.label_assignment}'")
+        if self.detector.refine_masks != "off" and not self.vasd.masks:
+            raise ConfigError("--refine-masks makes masks for the label maps: add --label-maps masks")
 
     @property
     def mask_budget(self) -> int | None:

@@ -12,6 +12,7 @@ import torch
 from gaussdet.config import DetectorConfig, MaskConfig
 from gaussdet.detect import Detector, detect_scene, make_detector
 from gaussdet.detect.base import dropped_reasons, request_bound_line
+from gaussdet.detect.refine import BoxRefiner, make_refiner
 from gaussdet.detect.registry import SIMULATED_DETECTORS
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import Detections
@@ -81,6 +82,16 @@ def build_detector(cfg: DetectorConfig, scene: Scene, seed: int = 0) -> Detector
     if cfg.name in SIMULATED_DETECTORS:
         return make_detector(cfg.name, scene_dir=scene.root, seed=seed, cameras=scene.cameras)
     return make_detector(cfg.name, **cfg.options())
+
+
+def build_refiner(cfg: DetectorConfig, scene: Scene, seed: int = 0) -> BoxRefiner | None:
+    """The box-to-mask refiner of ``cfg`` (``refine_masks``; the simulated one reads the
+    synthetic scene's ground truth), or None when off."""
+    if cfg.refine_masks == "off":
+        return None
+    if cfg.refine_masks == "simulated":
+        return make_refiner("simulated", scene_dir=scene.root, seed=seed, cameras=scene.cameras)
+    return make_refiner(cfg.refine_masks, model=cfg.refine_model, device=cfg.device)
 
 
 def detect(scene: Scene, detector: Detector, prompts: list[str], cache: Path, what: str, *,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -106,6 +107,12 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="what a detection paints into its view's label map: its instance mask where the detector gives "
                         "one (SAM 3, a COCO file with segmentation) or always its box (default: boxes; masks did not "
                         "pay on every seed of the simulated benchmark, docs/benchmarks.md)")
+    p.add_argument("--refine-masks", default="off", choices=["off", "sam2", "sam3", "simulated"],
+                   help="boxes without masks (a VLM's, a box detector's) become masks: each box prompts SAM 2 or SAM "
+                        "3's tracker on its image (Grounded-SAM's recipe; implies --label-maps masks); simulated: the "
+                        "synthetic benchmark's instrument")
+    p.add_argument("--refine-model", help="the refiner's model folder or hub name (default facebook/sam2.1-hiera-large, "
+                                          "facebook/sam3)")
     p.add_argument("--score-norm", default="max", choices=["max", "sum"])
     seed_option(p)
     threads_option(p)
@@ -136,12 +143,17 @@ def run_config(args) -> RunConfig:
         label_assignment=args.assign, seed=args.seed, device=args.device, segment_format=args.segment_format,
         model_views=args.model_views, mask_views=args.mask_views, detect_views=args.detect_views,
         generated_views=generate_config(args))
-    return cfg.chosen(args.paper, vote_candidates=args.vote_candidates,
-                      occlusion_aware=None if args.significance is None else args.significance == "occlusion-aware",
-                      repair=args.repair, repair_coherence=args.repair_coherence,
-                      referring_prior=args.referring_prior, view_neighbors=args.view_neighbors,
-                      view_transfer=args.view_transfer, label_maps=args.label_maps,
-                      presence_threshold=args.presence_threshold, count_objects=args.count_objects)
+    cfg = cfg.chosen(args.paper, vote_candidates=args.vote_candidates,
+                     occlusion_aware=None if args.significance is None else args.significance == "occlusion-aware",
+                     repair=args.repair, repair_coherence=args.repair_coherence,
+                     referring_prior=args.referring_prior, view_neighbors=args.view_neighbors,
+                     view_transfer=args.view_transfer, label_maps=args.label_maps,
+                     presence_threshold=args.presence_threshold, count_objects=args.count_objects)
+    if args.refine_masks == "off":
+        return cfg
+    # refined masks are for the label maps: masks unless --label-maps says otherwise (then an error)
+    return replace(cfg, detector=replace(cfg.detector, refine_masks=args.refine_masks, refine_model=args.refine_model),
+                   vasd=replace(cfg.vasd, label_maps=args.label_maps or "masks"))
 
 
 def cmd_run(args) -> int:

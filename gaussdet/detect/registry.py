@@ -30,6 +30,10 @@ DETECTORS: dict[str, tuple[str, str]] = {
 # The measuring instruments: they read a synthetic scene's ground truth, not its images.
 SIMULATED_DETECTORS = ("simulated", "simulated-masks")
 
+# Box-to-mask refiners (gaussdet.detect.refine; --refine-masks): off, two promptable
+# segmenters through transformers, and the synthetic benchmark's simulated one.
+REFINERS = ("off", "sam2", "sam3", "simulated")
+
 # The clients of an OpenAI-compatible server: cheap to build, bounded requests, an API key.
 ENDPOINT_DETECTORS = ("qwen-openai", "qwen3-openai")
 

@@ -5,7 +5,9 @@ instance: a mask, a box and a score (its query score times its presence score). 
 image is encoded once per call and the prompts reuse its embeddings, so a call is one
 vision pass and one light decoder pass per prompt. Masks are kept as compressed COCO RLE
 (:mod:`gaussdet.io.rle`) for the label maps (``--label-maps masks``). SAM 3 does not
-parse long referring sentences: give those to a VLM (``--referring-detector qwen3``).
+parse long referring sentences: give those to a VLM (``gaussdet detect SCENE --detector qwen3
+--prompts-file sentences.txt --out sentences.json``, then ``gaussdet run ... --detector sam3
+--referring-detections sentences.json``).
 """
 
 from __future__ import annotations

@@ -12,8 +12,9 @@ bilateral filter's ``no-filter`` and ``sigma-<f>`` (spatial sigma f times the me
 each choice beyond the paper alone on top of it: ``votes`` (the masks choose between a
 Gaussian's two nearest centres), ``occlusion-aware``, ``repair``, ``prior-gate`` /
 ``prior-soft``, ``views-<M>``, ``label-masks`` (label maps paint the detections'
-instance masks where a mask detector gives them), ``count-objects`` (a sentence keeps as
-many objects as it names).
+instance masks where a mask detector gives them), ``refine-masks`` (and every box without
+a mask made one by a promptable segmenter: the simulated refiner on simulated detections,
+SAM 2 otherwise), ``count-objects`` (a sentence keeps as many objects as it names).
 
 Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
 ``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-count-objects``,
@@ -31,6 +32,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from gaussdet.config import RunConfig
+from gaussdet.detect.registry import SIMULATED_DETECTORS
 from gaussdet.errors import GaussDetError
 from gaussdet.eval.lerf_ovs import evaluate_lerf_ovs
 from gaussdet.eval.ref_lerf import evaluate_ref_lerf
@@ -45,9 +47,11 @@ FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
                       "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
 PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
-                   "repair", "prior-", "views-", "label-masks", "count-objects")
+                   "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).
-LABEL_MAP_VARIANTS = ("gaussdet", "paper", "label-masks", "gaussdet+label-masks")
+# refine-masks: the boxes without masks (the sentences') refined to masks as well.
+LABEL_MAP_VARIANTS = ("gaussdet", "paper", "label-masks", "gaussdet+label-masks", "refine-masks",
+                      "gaussdet+refine-masks")
 
 
 def variant_config(cfg: RunConfig, name: str, kmeans_k: int = 64) -> RunConfig:
@@ -99,8 +103,13 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, referring_prior="off"))
     if name == "no-views":
         return replace(cfg, query=replace(q, view_neighbors=0))
-    if name in ("label-masks", "no-label-masks"):
-        return replace(cfg, vasd=replace(v, label_maps="masks" if name == "label-masks" else "boxes"))
+    if name in ("label-masks", "no-label-masks"):  # boxes: nothing refined to masks either
+        d = cfg.detector if name == "label-masks" else replace(cfg.detector, refine_masks="off")
+        return replace(cfg, detector=d, vasd=replace(v, label_maps="masks" if name == "label-masks" else "boxes"))
+    if name in ("refine-masks", "no-refine-masks"):  # boxes refined to masks (the simulated refiner on
+        refiner = "simulated" if cfg.detector.name in SIMULATED_DETECTORS else "sam2"  # simulated detections)
+        return replace(cfg, detector=replace(cfg.detector, refine_masks=refiner if name == "refine-masks" else "off"),
+                       vasd=replace(v, label_maps="masks") if name == "refine-masks" else v)
     if name in ("count-objects", "no-count-objects"):
         return replace(cfg, query=replace(q, count_objects=name == "count-objects"))
     if name == "transfer":

@@ -178,9 +178,11 @@ class Answers:
         for kind in ("labels", "referring"):
             det = self.given.get(kind)
             if det is not None and text in det.prompts:
-                return det.subset([text])
+                path = self.store.ondemand_path(digest([kind, "given", text])[:16])
+                return self.refined(f"'{text}'", det.subset([text]), path.with_name(f"{path.stem}_refined.json"))
         if not c.detector.name:
             raise GaussDetError(f"'{text}' is not in the label space and no detector is configured for this run "
                                 f"(it used detection files); rerun with --detector NAME or add it to --labels")
         path = self.store.ondemand_path(digest([asdict(replace(c.detector, api_key=None)), text])[:16])
-        return self._detected(f"'{text}'", path, [text], announce=True)
+        return self.refined(f"'{text}'", self._detected(f"'{text}'", path, [text], announce=True),
+                            path.with_name(f"{path.stem}_refined.json"))

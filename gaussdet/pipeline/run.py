@@ -84,6 +84,8 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
         self._label_votes: dict[str, np.ndarray] = {}  # level -> [N, L] label-map votes per Gaussian
         self._centres: dict[tuple, np.ndarray] = {}  # (level, label column) -> [G, 3]
         self._output_visibility: dict[tuple, dict[str, np.ndarray]] = {}  # camera -> level -> [G]
+        self._refiner = None  # the box-to-mask refiner, built when first asked for
+        self._refined: dict[str, Detections] = {}  # detections digest -> with refined masks
         self._detector = check_inputs(self.config, scene, self.given, self._groups is not None)
         self.scene = self._with_views(scene)
         if not scene.cameras:

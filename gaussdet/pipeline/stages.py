@@ -17,10 +17,11 @@ from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
 from gaussdet.grouping.groups import Groups
 from gaussdet.grouping.importers import load_given_groups
-from gaussdet.io.detections import Detections
+from gaussdet.detect.refine import refine_scene
+from gaussdet.io.detections import Detections, to_coco
 from gaussdet.query.knn import NeighborIndex
-from gaussdet.sources import build_detector, detect, write_masks
-from gaussdet.store import array_digest, features_key
+from gaussdet.sources import build_detector, build_refiner, detect, write_masks
+from gaussdet.store import array_digest, digest, features_key
 from gaussdet.vasd.bbox import MATCH_IOU, rendered_boxes
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
@@ -99,9 +100,31 @@ class Stages:
         and reused."""
         prompts = list(prompts)
         given = self.given.get(kind)
-        if given is not None:
-            return given.subset(prompts)
-        return self._detected(kind, self.store.detections_path(kind), prompts)
+        path = self.store.detections_path(kind)
+        det = given.subset(prompts) if given is not None else self._detected(kind, path, prompts)
+        return self.refined(kind, det, path.with_name(f"{kind}_refined.json"))
+
+    def refined(self, what: str, det: Detections, path: Path) -> Detections:
+        """``det`` with a mask for every box that has none (``--refine-masks``), kept at
+        ``path`` and reused while the detections and the refiner are the same."""
+        if self.config.detector.refine_masks == "off":
+            return det
+        key = digest(to_coco(det))
+        if key in self._refined:
+            return self._refined[key]
+        if self._refiner is None:
+            self._refiner = build_refiner(self.config.detector, self.scene, self.config.seed)
+        ref, ms = self._refiner, self.detect_scene
+
+        def make():
+            return refine_scene(ms, det, ref, self.store.detection_cache / "refined", progress=self.progress)
+
+        out = self.store.cached(f"masks from boxes ({what})", path,
+                                {"detections": key, "refiner": ref.name, "config": ref.config}, self._timed(
+                                    "detection", make), lambda: self.store.load_detections(path),
+                                lambda d: self.store.save_detections(path, d))
+        self._refined[key] = out
+        return out
 
     def _detected(self, what: str, path: Path, prompts: list[str], announce: bool = False) -> Detections:
         """The run detector's detections of ``prompts``, kept at ``path`` and reused while

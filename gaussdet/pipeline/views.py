@@ -197,6 +197,8 @@ class ViewsStage:
                     what += f" ({calls} call{'s' * (calls != 1)}, ~{duration(cost.total(nd, len(prompts)))})"
                     seconds += cost.total(nd, len(prompts))
                 parts.append(what)
+        if c.detector.refine_masks != "off":
+            parts.append(f"{c.detector.refine_masks} masks from the boxes on up to {nd} images")
         line = "plan: " + "; ".join(parts)
         if seconds:  # measured by benchmarks/cost.py; a GPU is far faster
             line += f"; model time on {CPU}: ~{duration(seconds)}"
