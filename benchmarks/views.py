@@ -29,6 +29,12 @@ all views; each budgeted run starts from a copy of the all-views run's masks, gr
 per-image detection cache (``--keep``: the budget part's ``run_1``, made here when missing),
 so only the detector's views' statistics, VASD and the answers are new.
 
+    python benchmarks/views.py --part grid --keep DIR --fractions 1,2,4 --detect-fractions 1,2,4 \
+        > benchmarks/results/views_grid_cluttered.json
+
+grid (#41): masks on 1/m of the views (``--fractions``) x the detector on 1/d (``--detect-fractions``),
+every cell's LeRF-OVS, Ref-LeRF and calls of each model.
+
 split (after a kept budget run): where a budget loses. The budgeted run again with the
 instance groups of the all-views run given (grouping from every view's masks, detections
 and VASD from the model views only), against both runs.
@@ -142,46 +148,97 @@ def budget(preset: str, seeds: list[int], fractions: list[int], keep: str | None
                     "evaluation frames whether or not the models saw them"}
 
 
-def detect(preset: str, seeds: list[int], fractions: list[int], keep: str) -> dict:
+def _budgeted(root: Path, seed_run, out_name: str, source: str | None, mask_count, detect_count) -> dict:
+    """One run with the two budgets, scored at the evaluation frames. ``source``: a finished run
+    whose masks, groups and per-image detection cache this one starts from (so only the
+    detector's views' statistics, VASD and the answers are new), or None for a run from scratch."""
     import shutil
 
     from gaussdet import Pipeline
     from gaussdet.eval.ablations import run_variants
 
-    per_seed: dict = {}
-    for seed in seeds:
-        root = Path(keep) / f"{preset}_{seed}"
-        sd, gt, sents, scene, base = _seed_run(root, preset, seed)
-        n_views = len(scene.cameras)
-        rows = {}
-        for f in fractions:
-            count = None if f == 1 else max(2, n_views // f)
-            out = root / ("run_1" if f == 1 else f"run_det_{f}")
-            if f != 1 and not out.exists():  # the all-views run's masks, groups and detection cache serve
-                shutil.copytree(root / "run_1", out, ignore=shutil.ignore_patterns(
-                    "vasd", "scores", "segments", "masks", "overlays", "query"))
-            t = time.perf_counter()
-            pipe = Pipeline(scene, replace(base, detect_views=count), out, progress=False, log=lambda *a: None)
-            pipe.run(write_outputs=False)
-            table = run_variants(pipe, gt["eval_frames"], root / f"eval_det_{f}", sd / "gt" / "lerf_ovs",
-                                 sd / "gt" / "ref_lerf", ("gaussdet",))["gaussdet"]
-            nm, nd = len(pipe.mask_scene.cameras), len(pipe.detect_scene.cameras)
-            rows["all" if count is None else f"1/{f}"] = {
-                "mask_views": nm, "detect_views": nd, "lerf_ovs_miou": round(table["lerf_ovs_miou"], 4),
-                "ref_lerf_miou": round(table["ref_lerf_miou"], 4),
-                "calls": {"sam_images": nm, "qwen_calls": nd * (len(base.labels) + len(sents))},
-                "seconds": round(time.perf_counter() - t, 1)}
-        per_seed[seed] = {"views": n_views, "budgets": rows}
+    sd, gt, sents, scene, base = seed_run
+    out = root / out_name
+    if source is not None and not out.exists():
+        shutil.copytree(root / source, out, ignore=shutil.ignore_patterns(
+            "vasd", "scores", "segments", "masks", "overlays", "query"))
+    t = time.perf_counter()
+    pipe = Pipeline(scene, replace(base, mask_views=mask_count, detect_views=detect_count), out, progress=False,
+                    log=lambda *a: None)
+    pipe.run(write_outputs=False)
+    table = run_variants(pipe, gt["eval_frames"], root / f"eval_{out_name}", sd / "gt" / "lerf_ovs",
+                         sd / "gt" / "ref_lerf", ("gaussdet",))["gaussdet"]
+    nm, nd = len(pipe.mask_scene.cameras), len(pipe.detect_scene.cameras)
+    return {"mask_views": nm, "detect_views": nd, "lerf_ovs_miou": round(table["lerf_ovs_miou"], 4),
+            "ref_lerf_miou": round(table["ref_lerf_miou"], 4),
+            "calls": {"sam_images": nm, "qwen_calls": nd * (len(base.labels) + len(sents))},
+            "seconds": round(time.perf_counter() - t, 1)}
+
+
+def _means(per_seed: dict, seeds: list[int], base_name: str) -> dict:
     names = list(next(iter(per_seed.values()))["budgets"])
     mean = {n: {k: round(float(np.mean([per_seed[s]["budgets"][n][k] for s in seeds])), 4)
                 for k in ("lerf_ovs_miou", "ref_lerf_miou")} for n in names}
     for n in names:
-        if "all" in mean:
-            mean[n]["delta_vs_all"] = {k: round(mean[n][k] - mean["all"][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
-    return {"preset": preset, "seeds": seeds, "mean": mean, "per_seed": per_seed,
+        if base_name in mean:
+            mean[n]["delta_vs_all"] = {k: round(mean[n][k] - mean[base_name][k], 4)
+                                       for k in ("lerf_ovs_miou", "ref_lerf_miou")}
+    return mean
+
+
+def detect(preset: str, seeds: list[int], fractions: list[int], keep: str) -> dict:
+    per_seed: dict = {}
+    for seed in seeds:
+        root = Path(keep) / f"{preset}_{seed}"
+        seed_run = _seed_run(root, preset, seed)
+        n_views = len(seed_run[3].cameras)
+        rows = {}
+        for f in fractions:
+            count = None if f == 1 else max(2, n_views // f)
+            rows["all" if count is None else f"1/{f}"] = _budgeted(
+                root, seed_run, "run_1" if f == 1 else f"run_det_{f}", None if f == 1 else "run_1", None, count)
+        per_seed[seed] = {"views": n_views, "budgets": rows}
+    return {"preset": preset, "seeds": seeds, "mean": _means(per_seed, seeds, "all"), "per_seed": per_seed,
             "note": "simulated detector and masks at default noise; masks on every view, the detector on the "
                     "budget's views (the first of the views stage's coverage order); masks scored at the "
                     "evaluation frames"}
+
+
+def grid(preset: str, seeds: list[int], mask_fractions: list[int], detect_fractions: list[int], keep: str) -> dict:
+    """Masks on 1/m of the views x the detector on 1/d of them (#41's table). Both budgets take
+    the first views of one coverage order, so the smaller set lies inside the larger. Per mask
+    budget one run from scratch (its detector on the first budget of ``detect_fractions``); the
+    other detector budgets start from its masks, groups and detection cache. Finished cells are
+    kept as ``grid_m{m}_d{d}.json`` and not redone."""
+    per_seed: dict = {}
+    for seed in seeds:
+        root = Path(keep) / f"{preset}_{seed}"
+        seed_run = _seed_run(root, preset, seed)
+        n_views = len(seed_run[3].cameras)
+
+        def count(f):
+            return None if f == 1 else max(2, n_views // f)
+
+        rows = {}
+        for m in mask_fractions:
+            first = None
+            for d in detect_fractions:
+                name = f"grid_m{m}_d{d}"
+                done = root / f"{name}.json"
+                if done.is_file():
+                    row = json.loads(done.read_text())
+                else:
+                    row = _budgeted(root, seed_run, name, first, count(m), count(d))
+                    _write(done, row)
+                first = first or name
+                rows[f"masks {'all' if m == 1 else f'1/{m}'}, detector {'all' if d == 1 else f'1/{d}'}"] = row
+        per_seed[seed] = {"views": n_views, "budgets": rows}
+    return {"preset": preset, "seeds": seeds, "mean": _means(per_seed, seeds, "masks all, detector all"),
+            "per_seed": per_seed,
+            "note": "simulated detector and masks at default noise (errors independent across views); each budget "
+                    "takes the first views of the views stage's coverage order; masks scored at the evaluation "
+                    "frames whether or not the models saw them; calls: SAM images and Qwen2.5-VL calls (one a "
+                    "view and prompt)"}
 
 
 def split(keep: str, fractions: list[int], preset: str, seeds: list[int]) -> dict:
@@ -316,12 +373,13 @@ def generated(preset: str, seeds: list[int], keep: str, counts: list[int | None]
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["budget", "split", "generated", "detect"], default="budget")
+    ap.add_argument("--part", choices=["budget", "split", "generated", "detect", "grid"], default="budget")
     ap.add_argument("--counts", default="same", help="--part generated: views to generate ('same' = as captured)")
     ap.add_argument("--preset", default="cluttered")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--fractions", default="1,2,4,8", help="1 = all views, k = 1/k of them")
     ap.add_argument("--keep", help="keep the runs here (and resume)")
+    ap.add_argument("--detect-fractions", default="1,2,4", help="--part grid: the detector's budgets (1/k)")
     ap.add_argument("--variants", default="", help="--part budget: ablation variants answered from the same runs "
                     "(e.g. no-transfer), each reported beside the default")
     a = ap.parse_args()
@@ -337,6 +395,11 @@ def main() -> None:
         if not a.keep:
             ap.error("--part detect starts from a kept all-views run: give --keep DIR")
         res = {"benchmark": "views", "part": "detect", "machine": machine(), **detect(a.preset, seeds, fr, a.keep)}
+    elif a.part == "grid":
+        if not a.keep:
+            ap.error("--part grid keeps its runs: give --keep DIR")
+        res = {"benchmark": "views", "part": "grid", "machine": machine(),
+               **grid(a.preset, seeds, fr, [int(f) for f in a.detect_fractions.split(",")], a.keep)}
     elif a.part == "split":
         if not a.keep:
             ap.error("--part split reads a kept budget run: give --keep DIR")
