@@ -175,11 +175,28 @@ def _budgeted(root: Path, seed_run, out_name: str, source: str | None, mask_coun
             "seconds": round(time.perf_counter() - t, 1)}
 
 
+def _answered(root: Path, seed_run, out_name: str, mask_count, detect_count, names) -> dict:
+    """A kept budgeted run answered again with other variants (eval/ablations.py)."""
+    from gaussdet import Pipeline
+    from gaussdet.eval.ablations import run_variants
+
+    sd, gt, sents, scene, base = seed_run
+    pipe = Pipeline(scene, replace(base, mask_views=mask_count, detect_views=detect_count), root / out_name,
+                    progress=False, log=lambda *a: None)
+    pipe.run(write_outputs=False)
+    tab = run_variants(pipe, gt["eval_frames"], root / f"eval_{out_name}", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
+                       tuple(names))
+    return {v: {k: round(tab[v][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")} for v in names}
+
+
 def _means(per_seed: dict, seeds: list[int], base_name: str) -> dict:
     names = list(next(iter(per_seed.values()))["budgets"])
     mean = {n: {k: round(float(np.mean([per_seed[s]["budgets"][n][k] for s in seeds])), 4)
                 for k in ("lerf_ovs_miou", "ref_lerf_miou")} for n in names}
     for n in names:
+        for v in per_seed[seeds[0]]["budgets"][n].get("variants", {}):
+            mean[n][v] = {k: round(float(np.mean([per_seed[s]["budgets"][n]["variants"][v][k] for s in seeds])), 4)
+                          for k in ("lerf_ovs_miou", "ref_lerf_miou")}
         if base_name in mean:
             mean[n]["delta_vs_all"] = {k: round(mean[n][k] - mean[base_name][k], 4)
                                        for k in ("lerf_ovs_miou", "ref_lerf_miou")}
@@ -204,12 +221,14 @@ def detect(preset: str, seeds: list[int], fractions: list[int], keep: str) -> di
                     "evaluation frames"}
 
 
-def grid(preset: str, seeds: list[int], mask_fractions: list[int], detect_fractions: list[int], keep: str) -> dict:
+def grid(preset: str, seeds: list[int], mask_fractions: list[int], detect_fractions: list[int], keep: str,
+         variants=()) -> dict:
     """Masks on 1/m of the views x the detector on 1/d of them (#41's table). Both budgets take
     the first views of one coverage order, so the smaller set lies inside the larger. Per mask
     budget one run from scratch (its detector on the first budget of ``detect_fractions``); the
     other detector budgets start from its masks, groups and detection cache. Finished cells are
-    kept as ``grid_m{m}_d{d}.json`` and not redone."""
+    kept as ``grid_m{m}_d{d}.json`` and not redone; ``variants`` (e.g. ``presence-0.5``) are
+    answered from each kept cell's run and kept beside it."""
     per_seed: dict = {}
     for seed in seeds:
         root = Path(keep) / f"{preset}_{seed}"
@@ -229,6 +248,10 @@ def grid(preset: str, seeds: list[int], mask_fractions: list[int], detect_fracti
                     row = json.loads(done.read_text())
                 else:
                     row = _budgeted(root, seed_run, name, first, count(m), count(d))
+                    _write(done, row)
+                missing = [v for v in variants if v not in row.get("variants", {})]
+                if missing:  # every stage resumes from the kept run; only the answers are new
+                    row.setdefault("variants", {}).update(_answered(root, seed_run, name, count(m), count(d), missing))
                     _write(done, row)
                 first = first or name
                 rows[f"masks {'all' if m == 1 else f'1/{m}'}, detector {'all' if d == 1 else f'1/{d}'}"] = row
@@ -380,7 +403,7 @@ def main() -> None:
     ap.add_argument("--fractions", default="1,2,4,8", help="1 = all views, k = 1/k of them")
     ap.add_argument("--keep", help="keep the runs here (and resume)")
     ap.add_argument("--detect-fractions", default="1,2,4", help="--part grid: the detector's budgets (1/k)")
-    ap.add_argument("--variants", default="", help="--part budget: ablation variants answered from the same runs "
+    ap.add_argument("--variants", default="", help="--part budget and grid: ablation variants answered from the same runs "
                     "(e.g. no-transfer), each reported beside the default")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
@@ -399,7 +422,8 @@ def main() -> None:
         if not a.keep:
             ap.error("--part grid keeps its runs: give --keep DIR")
         res = {"benchmark": "views", "part": "grid", "machine": machine(),
-               **grid(a.preset, seeds, fr, [int(f) for f in a.detect_fractions.split(",")], a.keep)}
+               **grid(a.preset, seeds, fr, [int(f) for f in a.detect_fractions.split(",")], a.keep,
+                      [v for v in a.variants.split(",") if v])}
     elif a.part == "split":
         if not a.keep:
             ap.error("--part split reads a kept budget run: give --keep DIR")

@@ -19,7 +19,8 @@ SAM 2 otherwise), ``count-objects`` (a sentence keeps as many objects as it name
 Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
 ``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-count-objects``,
 ``no-transfer`` (view-dependent votes from the near views as they are, not carried by rank;
-``transfer`` turns it back on in a run that had it off). ``a+b``: both, in turn.
+``transfer`` turns it back on in a run that had it off); ``presence-<t>``: "not here" below a
+dominant share of t instead of the default's. ``a+b``: both, in turn.
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -110,6 +111,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         refiner = "simulated" if cfg.detector.name in SIMULATED_DETECTORS else "sam2"  # simulated detections)
         return replace(cfg, detector=replace(cfg.detector, refine_masks=refiner if name == "refine-masks" else "off"),
                        vasd=replace(v, label_maps="masks") if name == "refine-masks" else v)
+    if name.startswith("presence-"):  # presence-0.5: "not here" below that share instead of the default's
+        return replace(cfg, query=replace(q, presence_threshold=float(name[9:])))
     if name in ("count-objects", "no-count-objects"):
         return replace(cfg, query=replace(q, count_objects=name == "count-objects"))
     if name == "transfer":
