@@ -1,9 +1,11 @@
 """The simulated box-to-mask refiner: SAM prompted with a box, on a synthetic scene.
 
-A measuring instrument, not a model. For a box it segments the object the box holds most
-of: the ground-truth instance with the most visible pixels inside the box, when they fill
-at least ``min_fill`` of it; else (a box on the background or on a sliver of an object)
-an ellipse in the box, as a segmenter given a box on nothing returns a blob. The mask then
+A measuring instrument, not a model. For a box it segments the object the box outlines:
+the ground-truth instance whose visible pixels best match the box (the highest IoU between
+them and the box's rectangle: a loose box still finds its object, a neighbour that reaches
+into it or a larger object under it does not win), when that IoU is at least ``MIN_IOU``;
+else (a box on the background or on a sliver of an object) an ellipse in the box, as a
+segmenter given a box on nothing returns a blob. The mask then
 errs as the simulated mask detector's do (:class:`~gaussdet.synth.sources.MaskDetectorNoise`:
 eroded or spilled edges, sometimes a touching object taken in). The box decides the object:
 a misread sentence's box on a distractor is refined to the distractor, as SAM would.
@@ -21,7 +23,7 @@ from gaussdet.errors import GaussDetError
 from gaussdet.io.rle import encode
 from gaussdet.synth.sources import MaskDetectorNoise, _noisy_mask, gt_instance_mask, load_gt, scene_cameras
 
-MIN_FILL = 0.1  # of the box's area, for the box to be read as holding an object
+MIN_IOU = 0.1  # between an object's visible pixels and the box, for the box to outline it
 
 
 class SimulatedRefiner(BoxRefiner):
@@ -41,7 +43,7 @@ class SimulatedRefiner(BoxRefiner):
         self.cameras = {c.name: c for c in (scene_cameras(self.scene_dir) if cameras is None else cameras)}
         self.seed = seed
         super().__init__({"scene": str(self.scene_dir.resolve()), "seed": seed, "noise": self.noise.__dict__,
-                          "min_fill": MIN_FILL})
+                          "min_iou": MIN_IOU})
 
     def masks(self, image, boxes, image_name=""):
         if image_name not in self.cameras:
@@ -52,14 +54,16 @@ class SimulatedRefiner(BoxRefiner):
 
 
 def _held(inst: np.ndarray, box: np.ndarray) -> int | None:
-    """The instance with the most visible pixels inside ``box`` (None: under MIN_FILL of it)."""
+    """The instance whose visible pixels have the highest IoU with ``box``'s rectangle
+    (None: under MIN_IOU)."""
     h, w = inst.shape
     x0, y0 = int(np.clip(np.floor(box[0]), 0, w)), int(np.clip(np.floor(box[1]), 0, h))
     x1, y1 = int(np.clip(np.ceil(box[2]), 0, w)), int(np.clip(np.ceil(box[3]), 0, h))
-    ids = inst[y0:y1, x0:x1].ravel()
-    ids = ids[ids >= 0]
+    inside = inst[y0:y1, x0:x1].ravel()
+    ids, within = np.unique(inside[inside >= 0], return_counts=True)
     if len(ids) == 0:
         return None
-    vals, counts = np.unique(ids, return_counts=True)
-    k = int(np.argmax(counts))
-    return int(vals[k]) if counts[k] >= MIN_FILL * max((x1 - x0) * (y1 - y0), 1) else None
+    total = np.array([(inst == i).sum() for i in ids])
+    iou = within / (total + (x1 - x0) * (y1 - y0) - within)
+    k = int(np.argmax(iou))
+    return int(ids[k]) if iou[k] >= MIN_IOU else None
