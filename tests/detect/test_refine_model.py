@@ -10,7 +10,7 @@ from gaussdet.detect.refine import make_refiner
 from gaussdet.io.detections import read_coco
 from gaussdet.io.rle import decode
 from tests.helpers import tiny_synth_scene
-from tests.masks.test_sam2_model import tiny_sam2
+from tests.masks.test_sam2_model import saved, tiny_sam2
 
 pytestmark = pytest.mark.models
 
@@ -22,10 +22,7 @@ def _boxes_and_image():
 
 def test_sam2_refiner_from_a_folder_is_sam2_prompted_with_the_box(tmp_path):
     model, proc = tiny_sam2()
-    path = tmp_path / "sam2"
-    model.save_pretrained(path)
-    proc.save_pretrained(path)
-    ref = make_refiner("sam2", model=str(path))
+    ref = make_refiner("sam2", model=str(saved(model, proc, tmp_path / "sam2")))
     img, boxes = _boxes_and_image()
     masks = [decode(m, 60, 90) for m in ref.masks(img, boxes)]
     assert len(masks) == 2 and all(m.shape == (60, 90) for m in masks)
@@ -41,10 +38,7 @@ def test_sam2_refiner_from_a_folder_is_sam2_prompted_with_the_box(tmp_path):
 def test_a_run_refines_with_sam2(tmp_path):
     """#40: `gaussdet run --refine-masks sam2 --refine-model FOLDER`: the sentences' boxes
     (the simulated referring detector's) become SAM 2 masks in the usual OUT layout."""
-    model, proc = tiny_sam2()
-    path = tmp_path / "sam2"
-    model.save_pretrained(path)
-    proc.save_pretrained(path)
+    path = saved(*tiny_sam2(), tmp_path / "sam2")
     sc, gt, ids = tiny_synth_scene(tmp_path, seed=3)
     out = tmp_path / "out"
     assert main(["run", str(sc), "--out", str(out), "--labels", ";".join(gt["object_categories"]),
@@ -77,10 +71,7 @@ def tiny_sam3_tracker():
 
 def test_sam3_tracker_refiner_from_a_folder(tmp_path):
     model, proc = tiny_sam3_tracker()
-    path = tmp_path / "sam3"
-    model.save_pretrained(path)
-    proc.save_pretrained(path)
-    ref = make_refiner("sam3", model=str(path))
+    ref = make_refiner("sam3", model=str(saved(model, proc, tmp_path / "sam3")))
     img, boxes = _boxes_and_image()
     masks = ref.masks(img, boxes)
     assert len(masks) == 2 and all(m["size"] == [60, 90] for m in masks)

@@ -48,6 +48,13 @@ def tiny_sam2():
     return model, proc
 
 
+def saved(model, proc, path):
+    """``model`` and ``proc`` saved to ``path`` by save_pretrained (what --checkpoint reads)."""
+    model.save_pretrained(path)
+    proc.save_pretrained(path)
+    return path
+
+
 def test_point_grid_is_sams():
     amg = pytest.importorskip("segment_anything.utils.amg", reason="pip install 'gaussdet[sam]'")
     np.testing.assert_allclose(_point_grid(5), amg.build_point_grid(5))
@@ -84,10 +91,7 @@ def test_sam2_masks_through_a_run(tmp_path, monkeypatch):
     by save_pretrained, loaded by the real loading code) writes a LangSplat mask file for
     every view, trains the instance features on them and writes the usual OUT layout.
     Grouping is k-means: random masks hold no instances for HDBSCAN to find."""
-    model, proc = tiny_sam2()
-    path = tmp_path / "sam2"
-    model.save_pretrained(path)
-    proc.save_pretrained(path)
+    path = saved(*tiny_sam2(), tmp_path / "sam2")
     sc, gt, _ = tiny_synth_scene(tmp_path, seed=3)
     out = tmp_path / "out"
     monkeypatch.setitem(sam_source.SETTINGS, "points_per_side", 4)  # a 4x4 grid: seconds, not minutes
