@@ -26,6 +26,7 @@ SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 MASK_SOURCES = ("sam", "sam2", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
 LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")  # = gaussdet.config.LABEL_ASSIGNMENTS (tested)
+REFINERS = ("off", "sam2", "sam3", "simulated")  # = gaussdet.detect.registry.REFINERS (tested)
 SAM_MODELS = ("vit_h", "vit_l", "vit_b")
 SPLAT_FILES = ".ply, .compressed.ply, .sog, meta.json, .spz, .splat or .ksplat"
 UP_CHOICES = ("auto", "x", "y", "z", "-x", "-y", "-z")  # = gaussdet.views.UP_CHOICES (tested)

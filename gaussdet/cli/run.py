@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from gaussdet.cli.options import (LABEL_ASSIGNMENTS, MASK_SOURCES, SAM_MODELS, SEGMENT_FORMATS, command,
+from gaussdet.cli.options import (LABEL_ASSIGNMENTS, MASK_SOURCES, REFINERS, SAM_MODELS, SEGMENT_FORMATS, command,
                                   detector_config, detector_options, generate_config, generate_options, model_views,
                                   scene_config, scene_options, seed_option, set_threads, share, split, threads_option)
 from gaussdet.cli.stages import vote_candidates_option
@@ -107,7 +107,7 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="what a detection paints into its view's label map: its instance mask where the detector gives "
                         "one (SAM 3, a COCO file with segmentation) or always its box (default: boxes; masks did not "
                         "pay on every seed of the simulated benchmark, docs/benchmarks.md)")
-    p.add_argument("--refine-masks", default="off", choices=["off", "sam2", "sam3", "simulated"],
+    p.add_argument("--refine-masks", default="off", choices=REFINERS,
                    help="boxes without masks (a VLM's, a box detector's) become masks: each box prompts SAM 2 or SAM "
                         "3's tracker on its image (Grounded-SAM's recipe; implies --label-maps masks); simulated: the "
                         "synthetic benchmark's instrument")

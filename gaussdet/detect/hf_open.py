@@ -10,8 +10,8 @@ from PIL import Image
 
 from gaussdet.boxes import classwise_nms
 from gaussdet.detect.base import Detected, Detector, add_dropped, clean_boxes
-from gaussdet.utils.hf import load_pretrained
 from gaussdet.errors import GaussDetError
+from gaussdet.utils.hf import hf_model
 
 
 class Owlv2Detector(Detector):
@@ -24,7 +24,7 @@ class Owlv2Detector(Detector):
                  nms_iou: float = 0.3, device: str | None = None, model_obj=None, processor=None, **_):
         super().__init__("owlv2", {"model": str(model), "threshold": threshold, "nms_iou": nms_iou})
         self.threshold, self.nms_iou = float(threshold), float(nms_iou)
-        self.model, self.processor = _hf_model("OWLv2", model, "Owlv2ForObjectDetection", "Owlv2Processor",
+        self.model, self.processor = hf_model("OWLv2", model, "Owlv2ForObjectDetection", "Owlv2Processor",
                                                model_obj, processor, device)
 
     def detect(self, image, prompts, image_name=""):
@@ -52,25 +52,6 @@ class Owlv2Detector(Detector):
         return Detected(d, dropped)
 
 
-def _hf_model(title: str, model: str, model_class: str, processor_class: str, model_obj=None, processor=None,
-              device: str | None = None):
-    """A transformers detector's (model, processor): given, or loaded from ``model`` (a
-    local path or a hub name) by the named transformers classes; in eval mode, on
-    ``device`` when given."""
-    if model_obj is None:
-        def load():
-            import transformers  # optional extra
-
-            return (getattr(transformers, model_class).from_pretrained(model),
-                    getattr(transformers, processor_class).from_pretrained(model))
-
-        model_obj, processor = load_pretrained(title, model, load)
-    model_obj = model_obj.eval()
-    if device:
-        model_obj.to(device)
-    return model_obj, processor
-
-
 def _norm(s: str) -> str:
     return " ".join(s.lower().replace(".", " ").split())
 
@@ -86,7 +67,7 @@ class GroundingDinoDetector(Detector):
         super().__init__("grounding-dino", {"model": str(model), "threshold": threshold,
                                             "text_threshold": text_threshold, "nms_iou": nms_iou})
         self.threshold, self.text_threshold, self.nms_iou = float(threshold), float(text_threshold), float(nms_iou)
-        self.model, self.processor = _hf_model("Grounding DINO", model, "AutoModelForZeroShotObjectDetection",
+        self.model, self.processor = hf_model("Grounding DINO", model, "AutoModelForZeroShotObjectDetection",
                                                "AutoProcessor", model_obj, processor, device)
 
     def match(self, phrase: str, prompts: list[str]) -> int:

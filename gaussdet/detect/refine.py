@@ -27,7 +27,7 @@ from gaussdet.errors import ConfigError
 from gaussdet.io.detections import Detections, ImageDetections
 from gaussdet.io.rle import encode
 from gaussdet.utils.atomic import write_json
-from gaussdet.utils.hf import load_pretrained
+from gaussdet.utils.hf import hf_model
 
 __all__ = ["REFINERS", "BoxRefiner", "make_refiner", "refine_scene"]
 _BUILT = {"sam2": ("gaussdet.detect.refine", "Sam2Refiner"), "sam3": ("gaussdet.detect.refine", "Sam3Refiner"),
@@ -70,17 +70,8 @@ class _TransformersRefiner(BoxRefiner):
     def __init__(self, model: str | None = None, device: str | None = None, model_obj=None, processor=None, **_):
         name = model or self.DEFAULT
         super().__init__({"model": str(name)})
-        if model_obj is None:
-            def load():
-                import transformers  # optional extra
-
-                return (getattr(transformers, self.MODEL_CLASS).from_pretrained(name),
-                        getattr(transformers, self.PROCESSOR_CLASS).from_pretrained(name))
-
-            model_obj, processor = load_pretrained(self.TITLE, name, load, role="mask refiner", extra="sam2")
-        self.model, self.processor = model_obj.eval(), processor
-        if device:
-            self.model.to(device)
+        self.model, self.processor = hf_model(self.TITLE, name, self.MODEL_CLASS, self.PROCESSOR_CLASS, model_obj,
+                                              processor, device, role="mask refiner", extra="sam2")
 
     def masks(self, image, boxes, image_name=""):
         if len(boxes) == 0:

@@ -17,8 +17,8 @@ import torch
 from PIL import Image
 
 from gaussdet.detect.base import Detector, clean_boxes
-from gaussdet.detect.hf_open import _hf_model
 from gaussdet.io.rle import encode
+from gaussdet.utils.hf import hf_model
 
 
 class Sam3Detector(Detector):
@@ -31,7 +31,7 @@ class Sam3Detector(Detector):
         super().__init__("sam3", {"model": str(model), "threshold": threshold, "mask_threshold": mask_threshold},
                          per_prompt=False)
         self.threshold, self.mask_threshold = float(threshold), float(mask_threshold)
-        self.model, self.processor = _hf_model("SAM 3", model, "Sam3Model", "Sam3Processor", model_obj, processor,
+        self.model, self.processor = hf_model("SAM 3", model, "Sam3Model", "Sam3Processor", model_obj, processor,
                                                device)
 
     def detect(self, image, prompts, image_name=""):

@@ -25,7 +25,7 @@ from PIL import Image
 from gaussdet.errors import GaussDetError
 from gaussdet.masks.langsplat import write_mask_files
 from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, stability_score
-from gaussdet.utils.hf import load_pretrained
+from gaussdet.utils.hf import hf_model
 
 DEFAULT_MODEL = "facebook/sam2.1-hiera-large"
 SIZES = ("tiny", "small", "base-plus", "large")  # the released SAM 2 / 2.1 Hiera sizes
@@ -66,17 +66,8 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
     ``model_obj`` / ``processor``). settings / update: the generator's thresholds (default
     :data:`~gaussdet.masks.sam.SETTINGS`, :data:`~gaussdet.masks.sam.UPDATE`). ``batch``:
     grid points decoded at once (each holds three full-resolution logit maps)."""
-    name = model or DEFAULT_MODEL
-    if model_obj is None:
-        def load():
-            import transformers  # optional extra
-
-            return transformers.Sam2Model.from_pretrained(name), transformers.Sam2Processor.from_pretrained(name)
-
-        model_obj, processor = load_pretrained("SAM 2", name, load, role="mask source", extra="sam2")
-    sam2 = model_obj.eval()
-    if device:
-        sam2.to(device)
+    sam2, processor = hf_model("SAM 2", model or DEFAULT_MODEL, "Sam2Model", "Sam2Processor", model_obj, processor,
+                               device, role="mask source", extra="sam2")
     st = dict(SETTINGS if settings is None else settings)
     dev = sam2.device
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from gaussdet.detect import Detector
+from gaussdet.detect.refine import refine_scene
 from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
 from gaussdet.grouping.groups import Groups
 from gaussdet.grouping.importers import load_given_groups
-from gaussdet.detect.refine import refine_scene
 from gaussdet.io.detections import Detections, to_coco
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.sources import build_detector, build_refiner, detect, write_masks

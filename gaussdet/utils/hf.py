@@ -23,3 +23,22 @@ def load_pretrained(title: str, model: str, load, role: str = "detector", extra:
                             f"your torch: see the README's install matrix ({e})") from None
     except (OSError, ValueError) as e:
         raise GaussDetError(f"cannot load {title} from '{model}' ({type(e).__name__}: {e})") from None
+
+
+def hf_model(title: str, model: str, model_class: str, processor_class: str, model_obj=None, processor=None,
+             device: str | None = None, role: str = "detector", extra: str = "detectors"):
+    """A transformers backend's (model, processor): given, or loaded from ``model`` (a local
+    path or a hub name) by the named transformers classes (:func:`load_pretrained`); in
+    eval mode, on ``device`` when given."""
+    if model_obj is None:
+        def load():
+            import transformers  # optional extra
+
+            return (getattr(transformers, model_class).from_pretrained(model),
+                    getattr(transformers, processor_class).from_pretrained(model))
+
+        model_obj, processor = load_pretrained(title, model, load, role=role, extra=extra)
+    model_obj = model_obj.eval()
+    if device:
+        model_obj.to(device)
+    return model_obj, processor

@@ -50,10 +50,11 @@ def test_unknown_public_name_is_an_attribute_error():
 
 def test_choice_lists_match_the_registry_and_presets():
     from gaussdet.cli import DETECTOR_NAMES, SYNTH_PRESETS, UP_CHOICES
-    from gaussdet.cli.options import LABEL_ASSIGNMENTS, MASK_SOURCES
+    from gaussdet.cli.options import LABEL_ASSIGNMENTS, MASK_SOURCES, REFINERS
     from gaussdet.config import LABEL_ASSIGNMENTS as CONFIG_ASSIGNMENTS
     from gaussdet.config import MASK_SOURCES as CONFIG_MASK_SOURCES
     from gaussdet.detect import available_detectors
+    from gaussdet.detect.registry import REFINERS as REGISTRY_REFINERS
     from gaussdet.synth.scene import PRESETS
     from gaussdet.views import UP_CHOICES as VIEWS_UP
 
@@ -62,3 +63,4 @@ def test_choice_lists_match_the_registry_and_presets():
     assert UP_CHOICES == VIEWS_UP
     assert MASK_SOURCES == CONFIG_MASK_SOURCES
     assert LABEL_ASSIGNMENTS == CONFIG_ASSIGNMENTS
+    assert REFINERS == REGISTRY_REFINERS
