@@ -114,6 +114,8 @@ class Stages:
             return self._refined[key]
         if self._refiner is None:
             self._refiner = build_refiner(self.config.detector, self.scene, self.config.seed)
+            if self._refiner.simulated:
+                self.msg.warning("masks from boxes: SIMULATED from the synthetic ground truth (a simulation, not SAM)")
         ref, ms = self._refiner, self.detect_scene
 
         def make():

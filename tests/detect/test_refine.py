@@ -123,6 +123,8 @@ def test_a_run_refines_the_sentences_boxes(scene, tmp_path, capsys):
             "--referring", sentence, "--groups", str(scene["ids"]), "--detector", "simulated",
             "--output-views", gt["eval_frames"][0]]
     assert main([*args, "--refine-masks", "simulated"]) == 0
+    said = capsys.readouterr()
+    assert "masks from boxes: SIMULATED" in said.out + said.err  # the instrument says what it is
     raw, refined = read_coco(out / "detections" / "referring.json"), read_coco(out / "detections" /
                                                                              "referring_refined.json")
     n = sum(len(d) for d in raw.images.values())
