@@ -117,13 +117,17 @@ class Stages:
             if self._refiner.simulated:
                 self.msg.warning("masks from boxes: SIMULATED from the synthetic ground truth (a simulation, not SAM)")
         ref, ms = self._refiner, self.detect_scene
+        # what the masks are made from: the images (or the synthetic ground truth), so that
+        # images changed in place are refined again even where their boxes are the same
+        source = self._key("gt") if ref.simulated else self._key("detect_images")
 
         def make():
-            return refine_scene(ms, det, ref, self.store.detection_cache / "refined", progress=self.progress)
+            return refine_scene(ms, det, ref, self.store.detection_cache / "refined" / source[:16],
+                                progress=self.progress)
 
         out = self.store.cached(f"masks from boxes ({what})", path,
-                                {"detections": key, "refiner": ref.name, "config": ref.config}, self._timed(
-                                    "detection", make), lambda: self.store.load_detections(path),
+                                {"detections": key, "refiner": ref.name, "config": ref.config, "from": source},
+                                self._timed("detection", make), lambda: self.store.load_detections(path),
                                 lambda d: self.store.save_detections(path, d))
         self._refined[key] = out
         return out
