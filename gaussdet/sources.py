@@ -20,7 +20,8 @@ from gaussdet.io.scene import Scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
 from gaussdet.masks.sam2 import check_sam2, write_sam2_masks
-from gaussdet.synth.sources import load_gt, simulated_masks
+from gaussdet.synth.sources import load_gt, mask_inputs, simulated_masks
+from gaussdet.store import digest
 from gaussdet.utils.log import Messages
 
 SIMULATED_DETECTOR = "SIMULATED detector from the synthetic ground truth (not a real model)"
@@ -47,6 +48,13 @@ def check_mask_source(scene: Scene, cfg: MaskConfig, images: bool = True) -> Non
     elif cfg.source == "classical":
         if images:
             scene.check_images()
+
+
+def simulated_masks_key(scene_dir: Path, fingerprints) -> str:
+    """The key of a synthetic scene's simulated masks: the ground truth they are made from
+    (gt/gaussians.npz, and gt/scene.json's objects and mask noise), not the detectors' noise."""
+    return digest({"gaussians": fingerprints.file(Path(scene_dir) / "gt" / "gaussians.npz"),
+                   **mask_inputs(scene_dir)})
 
 
 def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress: bool = True, log=None) -> Path:

@@ -28,7 +28,7 @@ from gaussdet.pipeline.views import ViewsStage
 from gaussdet.query.score import QueryResult
 from gaussdet.render.alignment import alignment_check
 from gaussdet.render.view import SceneTensors, scene_tensors
-from gaussdet.sources import resolve_device
+from gaussdet.sources import resolve_device, simulated_masks_key
 from gaussdet.store import RunStore, cameras_key, gaussians_key
 from gaussdet.utils.log import Messages
 from gaussdet.vasd.stats import ViewStats
@@ -175,6 +175,8 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
                 v = fp.files(sc.image_path(c) for c in sc.cameras)
             elif part == "gt":
                 v = fp.folder(Path(sc.root) / "gt") if sc.root is not None else "none"
+            elif part == "gt_masks":  # what the simulated masks read of it: not the detectors' noise
+                v = simulated_masks_key(Path(sc.root), fp) if sc.root is not None else "none"
             else:
                 raise KeyError(part)
             self._keys[part] = v

@@ -22,6 +22,7 @@ from gaussdet.io.detections import Detections, to_coco
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.sources import build_detector, build_refiner, detect, write_masks
 from gaussdet.store import array_digest, digest, features_key
+from gaussdet.utils.atomic import write_text
 from gaussdet.vasd.bbox import MATCH_IOU, rendered_boxes
 from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
@@ -40,9 +41,21 @@ class Stages:
             return Path(c.masks.path)
         d = self.store.mask_dir
         inputs = {"cameras": self._key("mask_cameras"), "masks": asdict(c.masks), "seed": c.seed,
-                  "from": self._key("gt") if c.masks.source == "simulated" else self._key("mask_images")}
+                  "from": self._key("gt_masks") if c.masks.source == "simulated" else self._key("mask_images")}
 
         def make():
+            # an image's file is kept (an interrupted run resumes, a view added reuses the
+            # others) only while it is made the same way: another source, checkpoint, seed or
+            # synthetic ground truth makes every file again (images changed in place are not seen)
+            made_by = {k: v for k, v in inputs.items() if k == "masks" or k == "seed"
+                       or (k == "from" and c.masks.source == "simulated")}
+            key = digest(made_by)
+            mark = d / "inputs.key"
+            if d.is_dir() and (not mark.is_file() or mark.read_text().strip() != key):
+                for f in d.glob("*_s.npy"):
+                    f.unlink()
+            d.mkdir(parents=True, exist_ok=True)
+            write_text(mark, key + "\n")
             write_masks(self.mask_scene, c.masks, d, seed=c.seed, progress=self.progress, log=self.log)
             (d / "done").write_text("ok\n")
             return d

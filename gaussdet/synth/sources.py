@@ -81,11 +81,25 @@ class MaskDetectorNoise:
 
 @dataclass(frozen=True)
 class MaskNoise:
-    over_segment: float = 0.1  # an object's m-level mask split in two
-    under_segment: float = 0.1  # two neighbouring objects merged at the m level
+    """The simulated SAM masks' errors (a scene's preset may record its own in gt/scene.json,
+    ``mask_noise``).
+
+    ``consistent`` False (the presets before #39): each view splits its objects' s-level
+    masks along a random line and over- / under-segments at random, so the errors cancel
+    over views and groups come out whole objects. True: as SAM does, the same object is cut
+    into the same parts from every view (a plane fixed on the object, through its Gaussians),
+    and ``over_segment`` / ``under_segment`` are the shares of objects split at m, or merged
+    with their nearest neighbour at m, in every view that shows them."""
+
+    over_segment: float = 0.1  # an object's m-level mask split in two (a view's chance, or a share of objects)
+    under_segment: float = 0.1  # two neighbouring objects merged at the m level (the same)
     drop: float = 0.05  # a mask missing
     boundary: int = 1  # pixels of random erosion / dilation
     min_pixels: int = 30
+    consistent: bool = False
+    # metres: the table, floor and walls cut into cells this size at s and m, the same cells
+    # from every view, as SAM breaks large surfaces into pieces (0: each surface whole at m)
+    surface_cell: float = 0.0
 
 
 def load_gt(scene_dir: str | os.PathLike) -> dict:
@@ -110,6 +124,14 @@ def _read_cached(path: Path, parse=_json_file):
 @functools.lru_cache(maxsize=8)
 def _parsed_at(path: str, mtime_ns: int, size: int, parse):
     return parse(Path(path))
+
+
+def mask_inputs(scene_dir: str | os.PathLike) -> dict:
+    """What :func:`simulated_masks` reads of gt/scene.json (its objects and ``mask_noise``),
+    beside gt/gaussians.npz: a run's masks and groups are kept while only the detectors'
+    noise changes."""
+    gt = load_gt(scene_dir)
+    return {"objects": gt["objects"], "mask_noise": gt.get("mask_noise", {})}
 
 
 def instance_mask(scene_dir: Path, frame: str) -> np.ndarray:
@@ -506,18 +528,25 @@ def _misread(errors: CorrelatedErrors, seed: int, e: dict, objs: list[dict], vis
     return pick if visible.get(pick, 0) >= 40 else None
 
 
-def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise = MaskNoise(),
+def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, noise: MaskNoise | None = None,
                     seed: int = 0, progress: bool = True, frames: list[str] | None = None,
                     cameras: list[Camera] | None = None) -> Path:
     """Write ``<frame>_s.npy`` SAM-like masks for every view (``cameras``, default the
     scene's own; ``frames``: only these names; see the module docstring).
 
-    Levels: s = object parts (each object split in two across its centroid) and
-    structure pieces; m = objects and structures; l = stacks merged (an apple with its
-    book) and structures; default = m. Resumable: existing files are kept.
+    Levels: s = object parts (each object split in two: across its centroid in each view,
+    or along its fixed plane with ``noise.consistent``) and structure pieces; m = objects
+    and structures; l = stacks merged (an apple with its book) and structures; default = m.
+    ``noise``: default the scene's recorded ``mask_noise``, else :class:`MaskNoise`'s
+    defaults. Resumable: existing files are kept.
     """
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     gt = load_gt(scene_dir)
+    if noise is None:
+        try:
+            noise = MaskNoise(**gt.get("mask_noise", {}))
+        except TypeError as e:
+            raise GaussDetError(f"'mask_noise' does not fit MaskNoise ({e})", scene_dir / "gt" / "scene.json") from None
     objs = gt["objects"]
     n_obj = len(objs)
     g = np.load(scene_dir / "gt" / "gaussians.npz")
@@ -527,6 +556,19 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
     wall_piece = np.where(struct == 2, _wall_index(g_model.means), 0)
     piece = np.where(g["instance_ids"] >= 0, g["instance_ids"],
                      np.where(struct == 0, n_obj, np.where(struct == 1, n_obj + 1, n_obj + 2 + wall_piece)))
+    n_labels = n_obj + 6
+    if noise.consistent:  # each object's second part renders as a label of its own: n_obj + 6 + instance
+        piece = np.where(_object_parts(g_model.means, g["instance_ids"], seed) == 1, n_labels + piece, piece)
+        over = {o["instance"] for o in objs if E.persistent_share(seed, "over-segment", o["instance"]) < noise.over_segment}
+        merged = _merged_pairs(objs, seed, noise.under_segment)
+        n_labels += n_obj
+    first_cell = n_labels
+    if noise.surface_cell > 0:  # each cell renders as a label of its own: first_cell + cell
+        cell = _surface_cells(g_model.means, struct, wall_piece, noise.surface_cell, seed)
+        owner = np.zeros(cell.max() + 1, np.int64)
+        owner[cell[cell >= 0]] = piece[cell >= 0]  # the surface each cell is part of
+        piece = np.where(cell >= 0, first_cell + cell, piece)
+        n_labels += len(owner)
     st = scene_tensors(g_model)
     labels_t = torch.as_tensor(piece)
     stack_of = {o["instance"]: (o["support"] if o["support"] is not None else o["instance"]) for o in objs}
@@ -540,9 +582,17 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
             continue
         # the view's index among the scene's own cameras (a subset's masks are the same), else its name
         rng = np.random.default_rng([seed, own[cam.name] if cam.name in own else 1_000_000 + zlib.crc32(cam.name.encode())])
-        lab, _ = render_label_map(st, cam, labels_t, n_obj + 6)
+        lab, _ = render_label_map(st, cam, labels_t, n_labels)
         lab = lab.numpy()
+        cells = None
+        if noise.surface_cell > 0:
+            cells = np.where(lab >= first_cell, lab - first_cell, -1)
+            lab = np.where(cells >= 0, owner[np.maximum(cells, 0)], lab)
+        if noise.consistent:
+            second = lab >= n_obj + 6  # the pixels of objects' second parts
+            lab = np.where(second, lab - n_obj - 6, lab)
         m_masks, s_masks, l_masks = [], [], []
+        m_of = {}  # consistent: instance -> its index in m_masks (the merged pairs below)
         for k in np.unique(lab[lab >= 0]):
             mk = lab == k
             if mk.sum() < noise.min_pixels:
@@ -551,9 +601,25 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
                 if rng.random() < noise.drop:
                     continue
                 mk = _boundary_noise(rng, mk, noise.boundary)
+                if noise.consistent:
+                    parts = [p for p in (mk & ~second, mk & second) if p.sum() >= noise.min_pixels]
+                    parts = parts if len(parts) == 2 else [mk]
+                    s_masks += parts
+                    if k in over and len(parts) == 2:
+                        m_masks += parts
+                    else:
+                        m_of[int(k)] = len(m_masks)
+                        m_masks.append(mk)
+                    continue
                 parts = _split(mk, rng)
                 s_masks += parts
                 m_masks += parts if rng.random() < noise.over_segment else [mk]
+            elif cells is not None:  # the surface's cells at s and m; whole at l (below)
+                for c in np.unique(cells[mk]):
+                    cm = mk & (cells == c)
+                    if c >= 0 and cm.sum() >= noise.min_pixels:
+                        m_masks.append(cm)
+                        s_masks.append(cm)
             else:
                 m_masks.append(mk)
                 s_masks += _split(mk, rng) if k == n_obj + 1 else [mk]  # floor pieces at s
@@ -563,8 +629,15 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
             if mk.sum() >= noise.min_pixels:
                 l_masks.append(mk)
         l_masks += [lab == k for k in range(n_obj, n_obj + 6) if (lab == k).sum() >= noise.min_pixels]
+        if noise.consistent:  # the same pairs merged in every view that shows both
+            gone = set()
+            for a, b in merged:
+                if a in m_of and b in m_of and m_of[a] not in gone and m_of[b] not in gone:
+                    m_masks[m_of[a]] = m_masks[m_of[a]] | m_masks[m_of[b]]
+                    gone.add(m_of[b])
+            m_masks = [mk for i, mk in enumerate(m_masks) if i not in gone]
         # under-segmentation: merge a random object mask with its nearest neighbour at m
-        if rng.random() < noise.under_segment and len(m_masks) > 2:
+        elif rng.random() < noise.under_segment and len(m_masks) > 2:
             i = int(rng.integers(len(m_masks)))
             ci_ = np.argwhere(m_masks[i]).mean(0)
             dist = [np.inf if j == i else np.linalg.norm(np.argwhere(mm).mean(0) - ci_) for j, mm in enumerate(m_masks)]
@@ -580,6 +653,59 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
             offset += len(masks)
         save_npy(path, seg)
     return out_dir
+
+
+def _object_parts(means: np.ndarray, instance_ids: np.ndarray, seed: int) -> np.ndarray:
+    """[N] 0 / 1: which of its object's two parts each Gaussian is in (0 for the rest).
+
+    A plane fixed on each object, as SAM cuts the same object into the same parts from every
+    view: through a point a little off the centroid of its Gaussians, its normal mostly up
+    (a top and a bottom part, as a head and a body) or sideways, drawn from the seed and the
+    instance."""
+    part = np.zeros(len(means), np.int64)
+    for inst in np.unique(instance_ids[instance_ids >= 0]):
+        sel = instance_ids == inst
+        p = means[sel]
+        n = np.array([E.persistent(seed, "part-plane", int(inst), a) for a in range(3)]) * [0.6, 0.6, 1.0]
+        n /= max(float(np.linalg.norm(n)), 1e-9)
+        d = (p - p.mean(0)) @ n
+        part[sel] = d > 0.3 * d.std() * E.persistent(seed, "part-offset", int(inst))
+    return part
+
+
+def _surface_cells(means: np.ndarray, struct: np.ndarray, wall: np.ndarray, size: float, seed: int) -> np.ndarray:
+    """[N] the cell of each structure Gaussian (-1 for objects): a grid of ``size`` metres on
+    each surface (x, y on the table and the floor; along the wall and up on a wall), its
+    origin shifted by the seed, cells numbered 0.. in order."""
+    off = np.array([E.persistent_share(seed, "surface-cell", a) for a in range(3)]) * size
+    x, y, z = ((means - off) / size).T
+    along = np.where(np.isin(wall, (0, 1)), y, x)  # walls 0 / 1 face x, 2 / 3 face y
+    u = np.where(struct == 2, along, x)
+    v = np.where(struct == 2, z, y)
+    key = np.stack([struct, wall * (struct == 2), np.floor(u), np.floor(v)], 1).astype(np.int64)
+    cell = np.full(len(means), -1, np.int64)
+    on = struct >= 0
+    if on.any():
+        cell[on] = np.unique(key[on], axis=0, return_inverse=True)[1].ravel()
+    return cell
+
+
+def _merged_pairs(objs: list[dict], seed: int, share: float) -> list[tuple[int, int]]:
+    """(object, its nearest object) pairs that SAM merges at m from every view: a share
+    ``share`` of the objects, drawn from the seed; each object in one pair at most."""
+    pos = np.array([o["position"] for o in objs], np.float64).reshape(-1, 3)
+    ids = [o["instance"] for o in objs]
+    pairs, used = [], set()
+    for a, i in enumerate(ids):
+        if i in used or E.persistent_share(seed, "under-segment", i) >= share:
+            continue
+        d = np.linalg.norm(pos - pos[a], axis=1)
+        d[[b for b, j in enumerate(ids) if j in used or j == i]] = np.inf
+        b = int(np.argmin(d)) if len(d) else 0
+        if len(d) and np.isfinite(d[b]):
+            pairs.append((i, ids[b]))
+            used |= {i, ids[b]}
+    return pairs
 
 
 def _wall_index(means: np.ndarray) -> np.ndarray:

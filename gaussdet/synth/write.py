@@ -72,6 +72,7 @@ def write_scene(scene: SynthScene, out: str | os.PathLike, eval_every: int = 4, 
         "preset": scene.preset,
         "detector_noise": scene.meta.get("detector_noise", {}),  # the simulated sources' noise beyond their defaults
         "referring_noise": scene.meta.get("referring_noise", {}),
+        **({"mask_noise": scene.meta["mask_noise"]} if scene.meta.get("mask_noise") else {}),  # the simulated SAM's
         **({"errors": scene.meta["errors"]} if scene.meta.get("errors") else {}),  # errors that persist across views
         "seed": scene.seed,
         "classes": scene.classes,

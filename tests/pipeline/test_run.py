@@ -114,3 +114,26 @@ def test_query_over_a_run_with_imported_laga_groups(scene, tmp_path):
     res = Pipeline.open(out, log=lambda *a: None, progress=False).answer(cat)
     want = np.isin(inst, [o["instance"] for o in gt["objects"] if o["category"] == cat])
     assert res.selected.sum() > 0 and (res.selected & want).sum() / (res.selected | want).sum() > 0.5
+
+
+def test_masks_made_another_way_are_made_again_and_kept_while_only_the_detector_changes(tmp_path):
+    from gaussdet import DetectorConfig, MaskConfig, RunConfig, open_scene
+    from gaussdet.utils.atomic import write_json
+    from tests.helpers import tiny_synth_scene
+
+    sc, gt, _ = tiny_synth_scene(tmp_path, seed=4)
+    cfg = RunConfig(labels=gt["object_categories"], masks=MaskConfig(source="simulated"),
+                    detector=DetectorConfig(name="simulated"))
+
+    def masks():
+        d = Pipeline(open_scene(sc), cfg, tmp_path / "out", progress=False, log=lambda *a: None).masks()
+        return {f.name: (f.stat().st_mtime_ns, np.load(f)) for f in sorted(d.glob("*_s.npy"))}
+
+    first = masks()
+    p = sc / "gt" / "scene.json"
+    write_json(p, {**gt, "detector_noise": {"miss_rate": 0.5}})  # the detectors' noise: the same masks
+    assert {k: v[0] for k, v in masks().items()} == {k: v[0] for k, v in first.items()}
+    write_json(p, {**gt, "mask_noise": {"surface_cell": 0.2}})  # the masks' own noise: every file again
+    again = masks()
+    assert again.keys() == first.keys()
+    assert sum(not np.array_equal(again[k][1], first[k][1]) for k in first) == len(first)

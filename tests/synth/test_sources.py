@@ -148,3 +148,81 @@ def test_absent_prompts_get_false_boxes_mostly_on_lookalikes(scene_dir):
             x0, y0, x1, y1 = b.astype(int)
             assert np.isin(inst[max(y0, 0):y1 + 1, max(x0, 0):x1 + 1], some).any()
     assert (np.concatenate([d.scores[d.labels == 0] for d in det.images.values()]) <= 0.45).all()  # low scores
+
+
+def test_consistent_masks_cut_each_object_into_the_same_parts_in_every_view(scene_dir, tmp_path):
+    import torch
+
+    from gaussdet.io.gaussians import read_ply
+    from gaussdet.io.scene import find_ply
+    from gaussdet.render.view import render_label_map, scene_tensors
+    from gaussdet.synth.sources import MaskNoise, _object_parts, scene_cameras
+
+    g = read_ply(find_ply(scene_dir))
+    ids = np.load(scene_dir / "gt" / "gaussians.npz")["instance_ids"]
+    part = _object_parts(g.means, ids, seed=0)
+    np.testing.assert_array_equal(part, _object_parts(g.means, ids, seed=0))  # fixed by the seed
+    objects = np.unique(ids[ids >= 0])
+    assert all(0 < (part[ids == o] == 1).mean() < 1 for o in objects)  # two parts each
+    # each Gaussian's 3D part, rendered: label 2 * instance + part (structures last)
+    pieces = torch.as_tensor(np.where(ids >= 0, 2 * ids + part, 2 * len(objects)))
+    st, cams = scene_tensors(g), scene_cameras(scene_dir)
+    best = {}
+    for consistent in (True, False):
+        out = tmp_path / str(consistent)
+        simulated_masks(scene_dir, out, MaskNoise(consistent=consistent, drop=0.0, boundary=0), progress=False)
+        ious = []
+        for cam in cams:
+            s_level = np.load(out / f"{cam.name}_s.npy")[1]
+            rendered = render_label_map(st, cam, pieces, 2 * len(objects) + 1)[0].numpy()
+            for lab in range(2 * len(objects)):
+                region = rendered == lab
+                if region.sum() < 30 or (rendered == lab ^ 1).sum() < 30:
+                    continue
+                under = s_level[region]
+                m = s_level == np.bincount(under[under >= 0].astype(int)).argmax() if (under >= 0).any() else region & False
+                ious.append((m & region).sum() / max((m | region).sum(), 1))
+        best[consistent] = float(np.median(ious))
+    # the s masks are the 3D parts seen from each view; a random line each view cuts across them
+    assert best[True] > 0.95 and best[False] < 0.8
+
+
+def test_simulated_masks_read_the_scenes_mask_noise_and_key_only_what_they_read(scene_dir, tmp_path):
+    import shutil
+
+    from gaussdet.sources import simulated_masks_key
+    from gaussdet.store import Fingerprints
+    from gaussdet.utils.atomic import write_json
+
+    sd = tmp_path / "scene"
+    shutil.copytree(scene_dir, sd)
+    fp = Fingerprints(tmp_path / "fp.json")
+    key = simulated_masks_key(sd, fp)
+    p = sd / "gt" / "scene.json"
+    gt = json.loads(p.read_text())
+    write_json(p, {**gt, "detector_noise": {"miss_rate": 0.5}, "errors": {"misread": 0.9}})
+    assert simulated_masks_key(sd, fp) == key  # the detectors' noise: the same masks
+    write_json(p, {**gt, "mask_noise": {"consistent": True, "over_segment": 1.0}})
+    assert simulated_masks_key(sd, fp) != key
+    simulated_masks(sd, tmp_path / "m", progress=False, frames=["frame_00001"])
+    assert json.loads((tmp_path / "m" / "simulated.json").read_text())["noise"]["over_segment"] == 1.0
+    write_json(p, {**gt, "mask_noise": {"bogus": 1}})
+    with pytest.raises(GaussDetError, match="mask_noise"):
+        simulated_masks(sd, tmp_path / "m2", progress=False, frames=["frame_00001"])
+
+
+def test_surface_cells_break_the_table_floor_and_walls_at_s_and_m_only(scene_dir, tmp_path):
+    from gaussdet.synth.sources import MaskNoise
+
+    counts, large = {}, {}
+    for cell in (0.0, 0.25):
+        out = tmp_path / str(cell)
+        simulated_masks(scene_dir, out, MaskNoise(drop=0.0, surface_cell=cell), progress=False,
+                        frames=["frame_00001", "frame_00005"])
+        segs = [np.load(f) for f in sorted(out.glob("*_s.npy"))]
+        counts[cell] = [[len(np.unique(a[i][a[i] >= 0])) for i in range(4)] for a in segs]
+        large[cell] = [a[3] for a in segs]
+    for whole, cut in zip(counts[0.0], counts[0.25]):
+        assert cut[2] > whole[2] and cut[1] > whole[1]  # more pieces at m and s
+    for a, b in zip(large[0.0], large[0.25]):  # l: each surface whole, as before
+        assert len(np.unique(a)) == len(np.unique(b)) and ((a >= 0) == (b >= 0)).mean() > 0.99
