@@ -4,7 +4,8 @@
 ``paper``: every choice of the paper (:meth:`RunConfig.paper`).
 
 The paper's ablations (section 6 and supplementary D) are taken from the paper's
-setting: ``no-sbr`` (background votes discarded), ``topk-<K>`` (one K instead of the
+setting: ``no-sbr`` (background votes discarded), ``single-label`` (each label's VASD from
+its own boxes alone: the query and the background), ``topk-<K>`` (one K instead of the
 ensemble), ``bbox`` (the "GaussDet + bbox" baseline; ``bbox-overlap``: matched at any
 overlap; ``bbox-footprint``: with the valid Gaussians' extent as the group's box), ``kmeans``
 (OpenGaussian-style k-means groups), ``sum-norm`` (sum-normalised group scores), the
@@ -47,7 +48,7 @@ FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 # ensemble (0 = all views), each choice beyond the paper alone and removed.
 BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
                       "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
-PAPER_ABLATIONS = ("no-sbr", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
+PAPER_ABLATIONS = ("no-sbr", "single-label", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
                    "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).
 # refine-masks: the boxes without masks (the sentences') refined to masks as well.
@@ -78,6 +79,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, topk=int(name[5:])))
     if name in ("bbox", "bbox-overlap", "bbox-footprint"):
         return replace(cfg, label_assignment=name, vasd=replace(v, repair=None))
+    if name == "single-label":
+        return replace(cfg, vasd=replace(v, label_space="single"))
     if name == "sum-norm":
         return replace(cfg, query=replace(q, score_norm="sum"))
     if name == "no-filter":

@@ -70,6 +70,9 @@ class Answers:
         if not text:
             raise GaussDetError("empty query")
         labels = list(self.config.labels)
+        if text in labels and self.config.vasd.label_space == "single":
+            det = self.detections("labels", labels).subset([text])
+            return self.score(text, self.vasd(self.vasd_stats(), det), 1)
         if text in labels:
             return self.score(text, self.label_vasd(), 1 + labels.index(text))
         det = self.prompt_detections(text)

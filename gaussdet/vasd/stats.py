@@ -35,7 +35,9 @@ class VASDConfig:
     repair: split groups whose Gaussians' label votes disagree (``vasd/repair.py``,
     None = off); label_maps: ``masks`` paints a detection's instance mask where the
     detector gives one (beyond the paper, measured and not the default), ``boxes`` always
-    its box (the paper's). The first two are beyond the paper.
+    its box (the paper's). The first two are beyond the paper. label_space: ``all`` (every
+    label painted into one label map, the paper's method) or ``single`` (each label's VASD from
+    its own boxes alone, the query and the background: the paper's single-label ablation).
     """
 
     opacity_threshold: float = 0.1
@@ -45,10 +47,13 @@ class VASDConfig:
     occlusion_aware: bool = True
     repair: RepairConfig | None = field(default_factory=RepairConfig)
     label_maps: str = "boxes"  # masks cost 0.010 LeRF-OVS on a dense seed (docs/benchmarks.md): not the default
+    label_space: str = "all"
 
     def __post_init__(self):
         if self.label_maps not in LABEL_MAPS:
             raise ConfigError(f"label_maps must be one of {', '.join(LABEL_MAPS)}, got '{self.label_maps}'")
+        if self.label_space not in ("all", "single"):
+            raise ConfigError(f"label_space must be 'all' or 'single', got '{self.label_space}'")
         if not self.ks or any(k < 0 for k in self.ks):
             raise ConfigError(f"ks must be non-empty, each >= 0 (0 = all views), got {self.ks}")
         if not (0 <= self.significance_threshold < 1 and 0 <= self.opacity_threshold < 1):

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 import signal
 import subprocess
 import sys
@@ -114,6 +115,34 @@ def test_query_over_a_run_with_imported_laga_groups(scene, tmp_path):
     res = Pipeline.open(out, log=lambda *a: None, progress=False).answer(cat)
     want = np.isin(inst, [o["instance"] for o in gt["objects"] if o["category"] == cat])
     assert res.selected.sum() > 0 and (res.selected & want).sum() / (res.selected | want).sum() > 0.5
+
+
+def test_single_label_space_answers_each_label_as_a_run_of_that_label_alone(tmp_path):
+    """The paper's single-label ablation: a label's VASD from its own boxes against the
+    background, as if the run's label space held that label only."""
+    from gaussdet import DetectorConfig, RunConfig, open_scene
+    from gaussdet.grouping.build import GroupingConfig
+    from gaussdet.vasd.stats import VASDConfig
+    from tests.helpers import tiny_synth_scene
+
+    sc, gt, ids = tiny_synth_scene(tmp_path, seed=3)
+    labels = gt["object_categories"]
+    base = RunConfig(labels=labels, queries=labels, detector=DetectorConfig(name="simulated"),
+                     grouping=GroupingConfig(given=str(ids)), vasd=VASDConfig(label_space="single"))
+    single = Pipeline(open_scene(sc), base, tmp_path / "single", progress=False, log=lambda *a: None)
+    results = single.answer_queries()
+    everything = Pipeline(open_scene(sc), replace(base, vasd=VASDConfig()), tmp_path / "all", progress=False,
+                          log=lambda *a: None).answer_queries()
+    differ = 0
+    for q in labels:
+        alone = Pipeline(open_scene(sc), replace(base, labels=(q,), queries=(q,), vasd=VASDConfig()),
+                         tmp_path / "all", progress=False, log=lambda *a: None)
+        np.testing.assert_allclose(results[q].scores, alone.answer(q).scores, atol=1e-6)
+        np.testing.assert_allclose(single.answer(q).scores, results[q].scores, atol=1e-6)
+        differ += not np.allclose(everything[q].scores, results[q].scores)
+    assert differ > 0  # the other labels' boxes painted over this one's change some answer
+    with pytest.raises(Exception, match="label_space"):
+        VASDConfig(label_space="one")
 
 
 def test_masks_made_another_way_are_made_again_and_kept_while_only_the_detector_changes(tmp_path):
