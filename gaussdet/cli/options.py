@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 # checks they stay equal (the CLI does not import those modules to learn them).
 DETECTOR_NAMES = ("grounding-dino", "owlv2", "qwen", "qwen-openai", "qwen3", "qwen3-openai", "sam3", "simulated",
                   "simulated-masks", "yolo-world")
-SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense")
+SYNTH_PRESETS = ("tiny", "small", "medium", "cluttered", "dense", "calibrated")
 SEGMENT_FORMATS = ("ply", "compressed-ply", "sog", "spz")  # = gaussdet.io.splats.WRITE_FORMATS (tested)
 MASK_SOURCES = ("sam", "sam2", "classical", "simulated")  # = gaussdet.config.MASK_SOURCES (tested)
 LABEL_ASSIGNMENTS = ("vasd", "bbox", "bbox-overlap", "bbox-footprint")  # = gaussdet.config.LABEL_ASSIGNMENTS (tested)

@@ -38,6 +38,7 @@ class Preset:
     # fields, and the referring detector's p_correct / p_distractor; () = their defaults
     detector_noise: tuple = ()
     referring_noise: tuple = ()
+    mask_noise: tuple = ()  # the simulated SAM masks' (gaussdet.synth.sources.MaskNoise fields)
     # errors that persist across views (gaussdet.synth.errors.CorrelatedErrors fields), None:
     # every error drawn afresh in each view (the presets' numbers before #39)
     errors: tuple | None = None
@@ -55,6 +56,16 @@ PRESETS = {
                     detector_noise=(("jitter", 0.08), ("miss_rate", 0.25), ("false_positives", 0.69),
                                     ("confusion", 0.10)),
                     referring_noise=(("p_correct", 0.7), ("p_distractor", 0.5))),
+    # LeRF's tabletop clutter (Figurines, Ramen): many small objects, repeats, stacks; views
+    # like LeRF's (about 150 around the table) at a third of its 986x728; the detectors' errors
+    # persist across views (CorrelatedErrors' defaults), and so do SAM's: the same parts, merges
+    # and surface cells from every view. Chosen on seeds 0-1 against the paper's ablations
+    # (benchmarks/calibrate.py, docs/benchmarks.md "The calibrated preset"; #39)
+    "calibrated": Preset(45, 150, 328, 242, 0.008, 0.045, (1.6, 1.0), 0.4, 0.25,
+                         detector_noise=(("jitter", 0.10),),
+                         mask_noise=(("consistent", True), ("over_segment", 0.5), ("under_segment", 0.15),
+                                     ("surface_cell", 0.5)),
+                         errors=()),
 }
 
 
@@ -151,7 +162,8 @@ def make_scene(preset: str = "small", seed: int = 0, n_objects: int | None = Non
     cams = _cameras(rng, pr, nv=pr.n_views if n_views is None else n_views)
     return SynthScene(g, cams, objects, inst.astype(np.int32), class_ids, struct.astype(np.int32), classes, preset, seed,
                       meta={"table_z": TABLE_Z, "table_size": pr.table, "detector_noise": dict(pr.detector_noise),
-                            "referring_noise": dict(pr.referring_noise), "errors": _errors(pr, errors)})
+                            "referring_noise": dict(pr.referring_noise), "mask_noise": dict(pr.mask_noise),
+                            "errors": _errors(pr, errors)})
 
 
 def _errors(pr: Preset, errors: str | None) -> dict | None:

@@ -81,3 +81,11 @@ def test_dense_preset_touching_stacks_and_its_noise(tmp_path):
     d = SimulatedDetector(tmp_path / "t")
     assert d.noise.miss_rate == 0.25 and d.noise.confusion == 0.10 and d.referring["p_correct"] == 0.7
     assert d.config["referring_noise"] == {"p_correct": 0.7, "p_distractor": 0.5}
+
+
+def test_calibrated_preset_records_errors_that_persist_for_detectors_and_masks():
+    s = make_scene("calibrated", seed=0)
+    assert len(s.cameras) == 150 and (s.cameras[0].width, s.cameras[0].height) == (328, 242)
+    assert s.meta["mask_noise"]["consistent"] is True and s.meta["mask_noise"]["surface_cell"] > 0
+    assert s.meta["errors"] is not None and s.meta["detector_noise"] == {"jitter": 0.10}
+    assert make_scene("cluttered", seed=0).meta["mask_noise"] == {}  # the old presets keep their masks
