@@ -48,8 +48,8 @@ FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
 # ensemble (0 = all views), each choice beyond the paper alone and removed.
 BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
                       "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
-PAPER_ABLATIONS = ("no-sbr", "single-label", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes", "occlusion-aware",
-                   "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
+PAPER_ABLATIONS = ("no-sbr", "single-label", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes",
+                   "occlusion-aware", "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).
 # refine-masks: the boxes without masks (the sentences') refined to masks as well.
 LABEL_MAP_VARIANTS = ("gaussdet", "paper", "label-masks", "gaussdet+label-masks", "refine-masks",

@@ -69,14 +69,21 @@ class Answers:
         text = text.strip()
         if not text:
             raise GaussDetError("empty query")
-        labels = list(self.config.labels)
-        if text in labels and self.config.vasd.label_space == "single":
-            det = self.detections("labels", labels).subset([text])
-            return self.score(text, self.vasd(self.vasd_stats(), det), 1)
-        if text in labels:
-            return self.score(text, self.label_vasd(), 1 + labels.index(text))
+        if text in self.config.labels:
+            return self.label_answer(text)
         det = self.prompt_detections(text)
         return self.score(text, self.vasd(self.vasd_stats(), det), 1, prior=self.referring_prior(text))
+
+    def label_answer(self, text: str, det: Detections | None = None,
+                     vasds: dict[str, VASD] | None = None) -> QueryResult:
+        """A label of the label space: its column of the label space's VASD (``vasds``, default
+        :meth:`label_vasd`), or with ``vasd.label_space`` "single" its own VASD from its boxes
+        alone (``det``: the labels' detections, default the run's)."""
+        labels = list(self.config.labels)
+        if self.config.vasd.label_space == "single":  # the label against the background alone
+            det = self.detections("labels", labels) if det is None else det
+            return self.score(text, self.vasd(self.vasd_stats(), det.subset([text])), 1)
+        return self.score(text, self.label_vasd() if vasds is None else vasds, 1 + labels.index(text))
 
     def view_answer(self, text: str, view: str | Camera) -> QueryResult:
         """A view-dependent sentence as seen from ``view``: its VASD from the votes of the

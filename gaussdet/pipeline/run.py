@@ -199,11 +199,7 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
             self.store.save_vasd("labels", vasds)
         self._label_vasd = vasds
         t = time.perf_counter()
-        labels = list(c.labels)
-        if c.vasd.label_space == "single":  # each label against the background alone
-            results = {q: self.score(q, self.vasd(stats, det.subset([q])), 1) for q in c.query_texts}
-        else:
-            results = {q: self.score(q, vasds, 1 + labels.index(q)) for q in c.query_texts}
+        results = {q: self.label_answer(q, det, vasds) for q in c.query_texts}
         if c.referring:
             rdet = self.detections("referring", c.referring)
             for s in c.referring:

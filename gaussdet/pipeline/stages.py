@@ -47,9 +47,8 @@ class Stages:
             # an image's file is kept (an interrupted run resumes, a view added reuses the
             # others) only while it is made the same way: another source, checkpoint, seed or
             # synthetic ground truth makes every file again (images changed in place are not seen)
-            made_by = {k: v for k, v in inputs.items() if k == "masks" or k == "seed"
-                       or (k == "from" and c.masks.source == "simulated")}
-            key = digest(made_by)
+            key = digest({"masks": inputs["masks"], "seed": c.seed,
+                          **({"from": inputs["from"]} if c.masks.source == "simulated" else {})})
             mark = d / "inputs.key"
             if d.is_dir() and (not mark.is_file() or mark.read_text().strip() != key):
                 for f in d.glob("*_s.npy"):

@@ -23,7 +23,7 @@ from gaussdet.io.detections import ImageDetections
 from gaussdet.query.referring import head_category
 from gaussdet.query.targets import parse_targets
 from gaussdet.synth.errors import CorrelatedErrors
-from gaussdet.synth.sources import (AbsentNoise, DetectorNoise, MaskDetectorNoise, load_gt, scene_cameras,
+from gaussdet.synth.sources import (AbsentNoise, DetectorNoise, MaskDetectorNoise, load_gt, recorded, scene_cameras,
                                     simulated_absent, simulated_detections, simulated_multi, simulated_referring)
 from gaussdet.synth.vocab import CATEGORIES, lookalikes
 
@@ -64,13 +64,7 @@ class SimulatedDetector(Detector):
         super().__init__(self.NAME, cfg, simulated=True, per_prompt=True)
 
     def _recorded(self, cls, key: str, over: dict | None = None):
-        """``cls`` built from the parameters gt/scene.json records under ``key`` (then
-        ``over``); a one-line error naming the file when they do not fit it."""
-        try:
-            return cls(**{**self.gt.get(key, {}), **(over or {})})
-        except TypeError as e:
-            raise GaussDetError(f"'{key}' does not fit {cls.__name__} ({e})", self.scene_dir / "gt" / "scene.json") \
-                from None
+        return recorded(cls, self.gt, key, self.scene_dir, over)
 
     def kind(self, prompt: str) -> tuple[str, list[int]]:
         """How the simulation answers ``prompt``: (``category`` | ``referring`` | ``multi`` |

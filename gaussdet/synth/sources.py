@@ -126,6 +126,16 @@ def _parsed_at(path: str, mtime_ns: int, size: int, parse):
     return parse(Path(path))
 
 
+def recorded(cls, gt: dict, key: str, scene_dir: str | os.PathLike, over: dict | None = None):
+    """``cls`` built from the parameters gt/scene.json records under ``key`` (then ``over``);
+    a one-line error naming the file when they do not fit it."""
+    try:
+        return cls(**{**gt.get(key, {}), **(over or {})})
+    except TypeError as e:
+        raise GaussDetError(f"'{key}' does not fit {cls.__name__} ({e})", Path(scene_dir) / "gt" / "scene.json") \
+            from None
+
+
 def mask_inputs(scene_dir: str | os.PathLike) -> dict:
     """What :func:`simulated_masks` reads of gt/scene.json (its objects and ``mask_noise``),
     beside gt/gaussians.npz: a run's masks and groups are kept while only the detectors'
@@ -543,10 +553,7 @@ def simulated_masks(scene_dir: str | os.PathLike, out_dir: str | os.PathLike, no
     scene_dir, out_dir = Path(scene_dir), Path(out_dir)
     gt = load_gt(scene_dir)
     if noise is None:
-        try:
-            noise = MaskNoise(**gt.get("mask_noise", {}))
-        except TypeError as e:
-            raise GaussDetError(f"'mask_noise' does not fit MaskNoise ({e})", scene_dir / "gt" / "scene.json") from None
+        noise = recorded(MaskNoise, gt, "mask_noise", scene_dir)
     objs = gt["objects"]
     n_obj = len(objs)
     g = np.load(scene_dir / "gt" / "gaussians.npz")
