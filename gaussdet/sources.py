@@ -16,7 +16,7 @@ from gaussdet.detect.refine import BoxRefiner, make_refiner
 from gaussdet.detect.registry import SIMULATED_DETECTORS
 from gaussdet.errors import GaussDetError
 from gaussdet.io.detections import Detections
-from gaussdet.io.scene import Scene, find_ply
+from gaussdet.io.scene import Scene
 from gaussdet.masks.classical import write_classical_masks
 from gaussdet.masks.sam import write_sam_masks
 from gaussdet.masks.sam2 import check_sam2, write_sam2_masks
@@ -51,10 +51,10 @@ def check_mask_source(scene: Scene, cfg: MaskConfig, images: bool = True) -> Non
 
 
 def simulated_masks_key(scene_dir: Path, fingerprints) -> str:
-    """The key of a synthetic scene's simulated masks: what they are made from (the scene's
-    PLY, gt/gaussians.npz, and gt/scene.json's objects and mask noise), not the detectors' noise."""
-    return digest({"ply": fingerprints.file(find_ply(scene_dir)),
-                   "gaussians": fingerprints.file(Path(scene_dir) / "gt" / "gaussians.npz"), **mask_inputs(scene_dir)})
+    """The key of a synthetic scene's simulated masks: the ground truth they are made from
+    (gt/gaussians.npz, and gt/scene.json's objects and mask noise), not the detectors' noise."""
+    return digest({"gaussians": fingerprints.file(Path(scene_dir) / "gt" / "gaussians.npz"),
+                   **mask_inputs(scene_dir)})
 
 
 def write_masks(scene: Scene, cfg: MaskConfig, out_dir, seed: int = 0, progress: bool = True, log=None) -> Path:

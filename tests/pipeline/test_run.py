@@ -166,19 +166,3 @@ def test_masks_made_another_way_are_made_again_and_kept_while_only_the_detector_
     again = masks()
     assert again.keys() == first.keys()
     assert sum(not np.array_equal(again[k][1], first[k][1]) for k in first) == len(first)
-
-
-def test_simulated_masks_are_made_again_when_the_scenes_ply_changes_in_place(tmp_path):
-    from gaussdet.io.gaussians import read_ply, write_ply
-    from gaussdet.io.scene import find_ply
-    from gaussdet.sources import simulated_masks_key
-    from gaussdet.store import Fingerprints
-    from tests.helpers import tiny_synth_scene
-
-    sc, _, _ = tiny_synth_scene(tmp_path, seed=4)
-    fp = Fingerprints(tmp_path / "fp.json")
-    key = simulated_masks_key(sc, fp)
-    g = read_ply(find_ply(sc))
-    g.means[:, 2] += 0.01  # what the masks render: the same ground truth files, other Gaussians
-    write_ply(find_ply(sc), g)
-    assert simulated_masks_key(sc, fp) != key
