@@ -7,8 +7,11 @@ timing would be vacuous. The weights are therefore shaped as in the model-stage 
 (large mask logits: stable masks) and the two score thresholds lowered so that every mask
 passes the predicted-IoU filter (the fast path's worst case: every mask is upscaled and
 scored at full resolution); the stability filter, box NMS and LaGa's overlap rules are
-the real ones. ``kept_masks`` says how many survived, ``decoder_s`` times the decoder
-alone, ``encoder_s`` the image encoder alone (common to both paths). Random masks are
+the real ones. Each path first segments the image once on a 2x2 grid, so that the timed
+image is one of a scene's many (the first call of a process also builds oneDNN's kernels
+and faults in its memory). ``kept_masks`` says how many survived, ``decoder_s`` times the
+decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
+segment-anything's own). Random masks are
 large and alike, so box NMS keeps only a few of them: ``mask_check`` compares both paths
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
@@ -37,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
 from gaussdet.masks.sam_decoder import grid_masks  # noqa: E402
+from gaussdet.masks.sam_encoder import set_image  # noqa: E402
 from tests.masks.test_sam_post import _masks_update_loop  # noqa: E402
 
 # every mask through the IoU filter (random IoUs are near 0) and masks_update's score
@@ -126,15 +130,18 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     st = dict(LOWERED, points_per_side=grid)
     out = {}
     for label, ref in (("fast", False), ("reference", True)):
+        grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
         seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
         t = time.perf_counter()
         layers, _ = seg(img)
         out[label] = (time.perf_counter() - t, layers)
     t = time.perf_counter()
-    SamPredictor(sam).set_image(img)  # the image encoder alone, common to both paths
-    t_enc = time.perf_counter() - t
+    SamPredictor(sam).set_image(img)  # segment-anything's image encoder alone
+    t_ref_enc = time.perf_counter() - t
     pred = SamPredictor(sam)
-    pred.set_image(img)
+    t = time.perf_counter()
+    set_image(pred, img)  # the fast path's
+    t_enc = time.perf_counter() - t
     pts = build_point_grid(grid) * np.array([img.shape[1], img.shape[0]])
     coords = torch.as_tensor(pred.transform.apply_coords(pts, img.shape[:2]), dtype=torch.float32)
     t = time.perf_counter()
@@ -146,6 +153,7 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     check_ok, check_worst = same_masks(check[False], check[True])
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
             "speedup": round(out["reference"][0] / out["fast"][0], 2), "encoder_s": round(t_enc, 1),
+            "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),
             "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), out["fast"][1])},
             "same_masks": ok and check_ok, "worst_mask_iou": round(min(worst, check_worst), 5),

@@ -11,11 +11,14 @@ of the other; if a filter would drop everything the top 3 are kept), and masks u
 100 px are removed. Difference from LangSplat: no extra crop layer (crop_n_layers=1
 there). Images taller than 1080 px are downscaled to 1080 p first, as LangSplat does.
 
-The grid is decoded by :mod:`gaussdet.masks.sam_decoder` (the same arithmetic as
-segment-anything's ``MaskDecoder``, reordered: 3-4x less work on a CPU), masks failing
-the predicted-IoU filter are never upscaled, and the per-mask filters run a batch of
-prompts at a time, so a full-resolution mask is held only once it has passed them.
-``reference=True`` runs the same generator through ``SamPredictor.predict_torch``.
+The image is embedded by :mod:`gaussdet.masks.sam_encoder` (segment-anything's ViT with
+its attention fused), the grid decoded by :mod:`gaussdet.masks.sam_decoder` (the same
+arithmetic as segment-anything's ``MaskDecoder``, reordered: 3-4x less work on a CPU);
+masks failing the predicted-IoU filter are never upscaled, and the others are upscaled
+and scored one at a time, keeping only the low-resolution logits of those that pass
+until box NMS has chosen (a full-resolution bitmap is made for the survivors alone).
+``reference=True`` runs the same generator through ``SamPredictor.set_image`` and
+``predict_torch``; both keep the same masks.
 
 Weights: ``--checkpoint sam_vit_h_4b8939.pth`` (ViT-H, as the papers use); the
 package is the optional extra ``gaussdet[sam]``.
@@ -27,12 +30,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
 from gaussdet.boxes import nms
 from gaussdet.errors import GaussDetError
 from gaussdet.masks.langsplat import write_mask_files
 from gaussdet.masks.sam_decoder import grid_masks
+from gaussdet.masks.sam_encoder import set_image
 from gaussdet.utils.torch_pair import pair_problem
 
 SETTINGS = dict(points_per_side=32, pred_iou_thresh=0.7, box_nms_thresh=0.7, stability_score_thresh=0.85,
@@ -61,10 +66,6 @@ def mask_boxes(masks: np.ndarray) -> np.ndarray:
     out[:, 2] = np.where(nonempty, w - 1 - cols[:, ::-1].argmax(1), 0)
     out[:, 3] = np.where(nonempty, h - 1 - rows[:, ::-1].argmax(1), 0)
     return out
-
-
-def box_nms(masks: np.ndarray, scores: np.ndarray, thr: float, boxes=mask_boxes) -> np.ndarray:
-    return nms(boxes(masks), scores, thr) if len(masks) else np.zeros(0, np.int64)
 
 
 def masks_update(masks: np.ndarray, scores: np.ndarray, iou_thr=0.8, score_thr=0.7, inner_thr=0.5) -> np.ndarray:
@@ -106,22 +107,34 @@ def levels_from_multimask(masks: np.ndarray, iou_preds: np.ndarray, logits: np.n
     return dedupe_levels(kept, boxes)
 
 
-def first_filters(masks: np.ndarray, iou: np.ndarray, stab: np.ndarray, settings: dict | None = None) -> np.ndarray:
+def first_filters(masks: np.ndarray | None, iou: np.ndarray, stab: np.ndarray, settings: dict | None = None,
+                  area: np.ndarray | None = None) -> np.ndarray:
     """SAM's per-mask filters (predicted IoU, stability, area): [M] bool. Each mask is
-    judged alone, so a batch at a time gives what all at once gives."""
+    judged alone, so a batch at a time gives what all at once gives. ``area`` [M]: the
+    masks' pixel counts, when the masks themselves are not at hand."""
     st = SETTINGS if settings is None else settings
     ok = (iou >= st["pred_iou_thresh"]) & (stab >= st["stability_score_thresh"])
-    return ok & (masks.reshape(len(masks), -1).sum(1) >= st["min_mask_region_area"])
+    if area is None:
+        area = masks.reshape(len(masks), -1).sum(1)
+    return ok & (area >= st["min_mask_region_area"])
 
 
 def dedupe_levels(kept, boxes=mask_boxes, settings: dict | None = None, update: dict | None = None):
-    """[(masks [M, H, W], iou [M], stability [M]) per level s, m, l], in grid order ->
-    layers (default, s, m, l): box NMS, then LaGa's ``masks_update`` per level."""
+    """Per level s, m, l, in grid order, either (masks [M, H, W], iou [M], stability [M])
+    or (take, iou [M], stability [M], boxes [M, 4]) with ``take(indices) -> [n, H, W]``
+    bool, for masks held elsewhere until they survive box NMS -> layers (default, s, m,
+    l): box NMS, then LaGa's ``masks_update`` per level."""
     st = SETTINGS if settings is None else settings
     levels = []
-    for m, iou, stab in kept:
-        keep = box_nms(m, iou, st["box_nms_thresh"], boxes)
-        m, score = m[keep], (stab * iou)[keep]
+    for entry in kept:
+        if len(entry) == 4:
+            take, iou, stab, box = entry
+        else:
+            m, iou, stab = entry
+            box = boxes(m) if len(m) else np.zeros((0, 4))
+            take = m.__getitem__
+        keep = nms(box, iou, st["box_nms_thresh"]) if len(iou) else np.zeros(0, np.int64)
+        m, score = take(keep), (stab * iou)[keep]
         keep = masks_update(m, score, **(UPDATE if update is None else update))
         levels.append([m[i] for i in keep])
     return [levels[0] + levels[1] + levels[2]] + levels
@@ -164,9 +177,10 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
     """``segment(image)`` for a loaded ``segment_anything`` ``Sam`` (on its device).
 
     settings / update: the generator's thresholds (default :data:`SETTINGS`, :data:`UPDATE`;
-    tests lower them so that many masks survive). reference: decode through
-    ``SamPredictor.predict_torch`` (segment-anything's own path, 3-4x slower) instead of
-    :func:`~gaussdet.masks.sam_decoder.grid_masks`; both give the same masks.
+    tests lower them so that many masks survive). reference: segment-anything's own path
+    (``SamPredictor.set_image`` and ``predict_torch``, several times slower) instead of
+    :func:`~gaussdet.masks.sam_encoder.set_image`, :func:`~gaussdet.masks.sam_decoder.grid_masks`
+    and the per-mask scoring below; both give the same masks.
     """
     try:
         from segment_anything import SamPredictor
@@ -180,37 +194,81 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
     def boxes(m):
         return batched_mask_to_box(torch.from_numpy(m)).numpy().astype(np.float64)
 
-    def decoded(coords):  # (index into P*3, full-resolution logits, IoU) a batch of prompts at a time
-        if not reference:
-            for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
-                yield index, sam.postprocess_masks(low[:, None], pred.input_size, pred.original_size)[:, 0], iou
-            return
+    def reference_levels(coords, h, w):
+        kept = [([], [], []) for _ in range(3)]
         for i in range(0, len(coords), 64):
             pt = coords[i : i + 64, None, :]
             lg, iou, _ = pred.predict_torch(pt, torch.ones(pt.shape[:2], dtype=torch.int64, device=dev),
                                             multimask_output=True, return_logits=True)
-            yield torch.arange(i * 3, i * 3 + lg.shape[0] * 3, device=dev), lg.flatten(0, 1), iou.flatten()
+            lg, iou = lg.flatten(0, 1), iou.flatten()
+            index = np.arange(i * 3, i * 3 + len(lg))
+            stab = calculate_stability_score(lg, thr, 1.0).cpu().numpy()
+            masks, iou = (lg > thr).cpu().numpy(), iou.cpu().numpy()
+            ok = first_filters(masks, iou, stab, st)
+            for k in range(3):  # index = prompt * 3 + level
+                sel = ok & (index % 3 == k)
+                for part, x in zip(kept[k], (masks, iou, stab)):
+                    part.append(x[sel])
+        empty = (np.zeros((0, h, w), bool), np.zeros(0, np.float32), np.zeros(0, np.float32))
+        return [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
+
+    def fast_levels(coords, h, w):
+        # One mask at a time at full resolution: its logits stay in cache, and only the
+        # low-resolution logits of a mask that passes are kept (a quarter of a megabyte,
+        # against 2.9 MB of full-resolution floats), upscaled again if it survives box NMS.
+        up = _upscaler(sam.image_encoder.img_size, pred.input_size, (h, w))
+
+        kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
+        for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
+            stats = []
+            for lg in low:
+                full = up(lg)
+                m = full > thr
+                stats.append((calculate_stability_score(full, thr, 1.0), m.sum(), batched_mask_to_box(m)))
+            stab, area, box = (torch.stack(x).cpu().numpy() for x in zip(*stats))
+            index, iou = index.cpu().numpy(), iou.cpu().numpy()
+            ok = first_filters(None, iou, stab, st, area=area)
+            for j in np.nonzero(ok)[0]:  # index = prompt * 3 + level
+                for part, x in zip(kept[index[j] % 3], (low[j], iou[j], stab[j], box[j])):
+                    part.append(x)
+
+        def take(lows):
+            def masks(keep):
+                return np.stack([(up(lows[i]) > thr).cpu().numpy() for i in keep]) if len(keep) else \
+                    np.zeros((0, h, w), bool)
+            return masks
+
+        return [(take(lows), np.asarray(iou, np.float32), np.asarray(stab, np.float32),
+                 np.asarray(box, np.float64).reshape(-1, 4)) for lows, iou, stab, box in kept]
 
     def segment(img):
         if img.shape[0] > 1080:  # LangSplat: downscale to 1080p
             s = 1080 / img.shape[0]
             img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), 1080), Image.BILINEAR))
         h, w = img.shape[:2]
-        pred.set_image(img)
-        pts = build_point_grid(st["points_per_side"]) * np.array([w, h])  # SAM's own grid
-        coords = torch.as_tensor(pred.transform.apply_coords(pts, (h, w)), dtype=torch.float32, device=dev)
-        kept = [([], [], []) for _ in range(3)]
         with torch.no_grad():
-            for index, logits, iou in decoded(coords):
-                stab = calculate_stability_score(logits, thr, 1.0).cpu().numpy()
-                masks, iou, index = (logits > thr).cpu().numpy(), iou.cpu().numpy(), index.cpu().numpy()
-                ok = first_filters(masks, iou, stab, st)
-                for k in range(3):  # index = prompt * 3 + level
-                    sel = ok & (index % 3 == k)
-                    for part, x in zip(kept[k], (masks, iou, stab)):
-                        part.append(x[sel])
-        empty = (np.zeros((0, h, w), bool), np.zeros(0, np.float32), np.zeros(0, np.float32))
-        kept = [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
+            pred.set_image(img) if reference else set_image(pred, img)
+            pts = build_point_grid(st["points_per_side"]) * np.array([w, h])  # SAM's own grid
+            coords = torch.as_tensor(pred.transform.apply_coords(pts, (h, w)), dtype=torch.float32, device=dev)
+            kept = reference_levels(coords, h, w) if reference else fast_levels(coords, h, w)
         return dedupe_levels(kept, boxes, st, update), (h, w)
 
     return segment
+
+
+def _upscaler(img_size: int, input_size: tuple[int, int], original_size: tuple[int, int]):
+    """``Sam.postprocess_masks`` for one mask: [256, 256] low-res logits -> [H, W].
+
+    The first bilinear pass reads only the low-res rows and columns that the crop to
+    ``input_size`` keeps (plus one, the interpolation's neighbour): the same source
+    coordinates, taps and weights, so the same numbers, without upscaling the padding."""
+    ih, iw = input_size
+
+    def up(low):
+        n = low.shape[-1]
+        f = img_size // n
+        r, c = min(n, -(-ih // f) + 1), min(n, -(-iw // f) + 1)
+        x = F.interpolate(low[None, None, :r, :c], (r * f, c * f), mode="bilinear", align_corners=False)
+        return F.interpolate(x[..., :ih, :iw], original_size, mode="bilinear", align_corners=False)[0, 0]
+
+    return up

@@ -64,7 +64,7 @@ def grid_masks(model, features: torch.Tensor, coords: torch.Tensor, min_iou: flo
             continue
         mlps = dec.output_hypernetworks_mlps  # mask k reads output token k + 1 (token 0 is the IoU token)
         hyper = torch.stack([mlps[k](queries[rows, k + 1]) for k in (1, 2, 3)], 1)  # [b, 3, 32]
-        logits = _upscale(dec.output_upscaling, keys[rows], hyper)
+        logits = _upscale(dec.output_upscaling, keys, rows, hyper)
         sel = keep[rows]
         index = (start + rows[:, None]) * 3 + torch.arange(3, device=rows.device)
         yield index[sel], logits[sel], iou[rows][sel]
@@ -110,9 +110,10 @@ def _token_to_image(attn, q, keys, keyed):
     return attn.out_proj(out.transpose(1, 2).flatten(2))
 
 
-def _image_to_token(attn, image_q, tokens_k, tokens_v):
+def _image_to_token(attn, image_q, tokens_k, tokens_v, residual):
     """Image tokens image_q [B or 1, 4096, 256] attending to prompt tokens [B, T, 256],
-    contracted through the tokens: the image side meets [256, n*T] and [n*T, 256] only."""
+    contracted through the tokens: the image side meets [256, n*T] and [n*T, 256] only.
+    Returns residual [B or 1, 4096, 256] + the attention, in one product."""
     n, B = attn.num_heads, tokens_k.shape[0]
     kh = _heads(attn.k_proj(tokens_k), n)  # [B, n, T, d]
     vh = _heads(attn.v_proj(tokens_v), n)
@@ -127,8 +128,9 @@ def _image_to_token(attn, image_q, tokens_k, tokens_v):
     scores = (scores + bias[..., None]).div_(math.sqrt(d))
     w = _softmax_tokens(scores.view(B, n, -1, scores.shape[-1]))  # over the T tokens of each head
     wo = attn.out_proj.weight.view(-1, n, d).permute(1, 2, 0)  # [n, d, 256]
-    vo = (vh @ wo).flatten(1, 2)  # [B, n*T, 256]
-    return torch.baddbmm(attn.out_proj.bias.expand(B, 1, -1), w.flatten(1, 2).transpose(1, 2), vo)
+    # the output bias rides on the values: each head's weights over the tokens sum to 1
+    vo = (vh @ wo).flatten(1, 2) + attn.out_proj.bias / n  # [B, n*T, 256]
+    return torch.baddbmm(residual.expand(B, -1, -1), w.flatten(1, 2).transpose(1, 2), vo)
 
 
 def _softmax_tokens(s):
@@ -148,8 +150,8 @@ def _first_layer(layer, shared, tokens, image, pos):
     w = torch.softmax(qh @ _heads(shared.k, n).transpose(-1, -2) / math.sqrt(qh.shape[-1]), -1)
     queries = layer.norm2(queries + t2i.out_proj((w @ _heads(shared.v, n)).transpose(-3, -2).flatten(-2)))
     queries = layer.norm3(queries + layer.mlp(queries))
-    attn = _image_to_token(layer.cross_attn_image_to_token, shared.q_i2t[None], queries + tokens, queries)
-    return queries, layer.norm4(attn.add_(image))
+    keys = _image_to_token(layer.cross_attn_image_to_token, shared.q_i2t[None], queries + tokens, queries, image[None])
+    return queries, layer.norm4(keys)
 
 
 def _layer(layer, queries, keys, tokens, pos):
@@ -159,25 +161,38 @@ def _layer(layer, queries, keys, tokens, pos):
     keyed = keys + pos  # both cross attentions read the image tokens with their encoding
     queries = layer.norm2(queries + _token_to_image(layer.cross_attn_token_to_image, queries + tokens, keys, keyed))
     queries = layer.norm3(queries + layer.mlp(queries))
-    attn = _image_to_token(layer.cross_attn_image_to_token, keyed, queries + tokens, queries)
-    return queries, layer.norm4(attn.add_(keys))
+    keys = _image_to_token(layer.cross_attn_image_to_token, keyed, queries + tokens, queries, keys)
+    return queries, layer.norm4(keys)
 
 
-def _upscale(up, keys, hyper):
+def _upscale(up, keys, rows, hyper):
     """``output_upscaling`` then the hypernetwork product, kept token-major: a 2x2
     stride-2 transposed convolution is one matrix product per input pixel, so the
-    [4096, 256] tokens never go through a convolution layout.
-    keys: [b, 4096, 256]; hyper: [b, 3, 32] -> logits [b, 3, 256, 256]."""
+    [4096, 256] tokens never go through a convolution layout. One prompt at a time, its
+    activations in place: on a CPU, fresh tensors of a batch's size cost more in page
+    faults than the products themselves.
+    keys: [B, 4096, 256]; rows: [b] the prompts to upscale; hyper: [b, 3, 32] -> logits [b, 3, 256, 256]."""
     conv1, norm, act1, conv2, act2 = up
-    b, n = keys.shape[:2]
+    b, n = len(rows), keys.shape[1]
     side = math.isqrt(n)
     w1 = conv1.weight.permute(0, 2, 3, 1).flatten(1)  # [256, (a, b, 64)]
-    x = torch.addmm(conv1.bias.repeat(4), keys.flatten(0, 1), w1).view(b, n, 4, -1)
-    x = act1(F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d is over channels
     w2 = conv2.weight.permute(0, 2, 3, 1).flatten(1)  # [64, (a', b', 32)]
-    x = act2(torch.addmm(conv2.bias.repeat(4), x.flatten(0, 2), w2)).view(b, n * 16, -1)  # [b, pixels, 32]
-    lg = (x @ hyper.transpose(1, 2)).view(b, side, side, 2, 2, 2, 2, 3)  # (i, j, a, b, a', b', mask)
+    b1, b2 = conv1.bias.repeat(4), conv2.bias.repeat(4)
+    out = keys.new_empty(b, n * 16, 3)
+    for i, r in enumerate(rows.tolist()):
+        x = torch.addmm(b1, keys[r], w1).view(n, 4, -1)
+        x = _gelu_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d: channels
+        x = _gelu_(act2, torch.addmm(b2, x.view(-1, x.shape[-1]), w2))  # [(pixel, a, b), (a', b', 32)]
+        torch.mm(x.view(n * 16, -1), hyper[i].T, out=out[i])
+    lg = out.view(b, side, side, 2, 2, 2, 2, 3)  # (i, j, a, b, a', b', mask)
     return lg.permute(0, 7, 1, 3, 5, 2, 4, 6).reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
+
+
+def _gelu_(act, x):
+    """``act(x)`` in place for the exact GELU SAM uses (any other activation: ``act(x)``)."""
+    if isinstance(act, torch.nn.GELU) and act.approximate == "none":
+        return torch.ops.aten.gelu_(x)
+    return act(x)
 
 
 def reference_logits(model, features: torch.Tensor, coords: torch.Tensor, batch: int = 64):

@@ -199,3 +199,52 @@ def test_sam_masks_on_a_ray_pool_equal_one_process(tmp_path, monkeypatch):
     assert len(one) == 4
     for p in one:
         np.testing.assert_array_equal(np.load(p), np.load(tmp_path / "ray" / p.name))
+
+
+def test_fast_encoder_equals_segment_anything_encoder():
+    """image_embedding (fused attention, relative positions as its mask) gives what
+    ImageEncoderViT.forward gives: a windowed and a global block, relative positions
+    random (they start at zero), a non-square image padded as SamPredictor pads it."""
+    pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
+    pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
+    from segment_anything import SamPredictor
+    from segment_anything.build_sam import _build_sam
+
+    from gaussdet.masks.sam_encoder import image_embedding, set_image
+
+    torch.manual_seed(0)
+    sam = _build_sam(encoder_embed_dim=32, encoder_depth=2, encoder_num_heads=2, encoder_global_attn_indexes=[1]).eval()
+    with torch.no_grad():
+        for blk in sam.image_encoder.blocks:
+            blk.attn.rel_pos_h.normal_(0, 1.0)
+            blk.attn.rel_pos_w.normal_(0, 1.0)
+    assert sam.image_encoder.blocks[0].window_size > 0 and sam.image_encoder.blocks[1].window_size == 0
+    img = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    ref, ours = SamPredictor(sam), SamPredictor(sam)
+    ref.set_image(img)
+    set_image(ours, img)
+    assert (ours.original_size, ours.input_size) == (ref.original_size, ref.input_size) and ours.is_image_set
+    scale = ref.features.abs().max().item()
+    torch.testing.assert_close(ours.features, ref.features, atol=1e-5 * scale, rtol=0)
+    x = torch.randn(1, 3, 1024, 1024, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        torch.testing.assert_close(image_embedding(sam.image_encoder, x), sam.image_encoder(x), atol=1e-5 * scale,
+                                   rtol=0)
+
+
+@pytest.mark.parametrize("size", [(728, 986), (986, 728), (120, 160), (1024, 1024)])
+def test_one_mask_upscaler_equals_postprocess_masks(size):
+    """The per-mask upscaling reads only the low-res rows and columns the crop keeps, and
+    gives Sam.postprocess_masks's numbers exactly."""
+    pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
+    pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
+    from segment_anything.utils.transforms import ResizeLongestSide
+
+    from gaussdet.masks.sam import _upscaler
+
+    sam = _shaped_sam()
+    input_size = ResizeLongestSide(1024).get_preprocess_shape(*size, 1024)
+    low = torch.randn(3, 256, 256, generator=torch.Generator().manual_seed(3)) * 20
+    ref = sam.postprocess_masks(low[:, None], input_size, size)[:, 0]
+    up = _upscaler(sam.image_encoder.img_size, input_size, size)
+    assert torch.equal(torch.stack([up(x) for x in low]), ref)

@@ -1,7 +1,8 @@
 import numpy as np
 
 from gaussdet.masks.langsplat import write_mask_file
-from gaussdet.masks.sam import levels_from_multimask, masks_update, stability_score
+from gaussdet.masks.sam import (dedupe_levels, first_filters, levels_from_multimask, mask_boxes, masks_update,
+                                stability_score)
 
 
 def square(h, w, y0, y1, x0, x1):
@@ -35,6 +36,34 @@ def test_multimask_levels_and_layout(tmp_path):
     write_mask_file(tmp_path / "f_s.npy", layers, (h, w))
     a = np.load(tmp_path / "f_s.npy")
     assert a.shape == (4, h, w) and a[1].max() < a[2][a[2] >= 0].min() and a[3].max() == 9  # ids 0-4, 5-6, 7-8, 9
+
+
+def test_masks_held_elsewhere_dedupe_as_masks_at_hand():
+    """The generator keeps a passing mask's low-res logits and its box, and makes the
+    bitmap only for masks that survive box NMS: the layers are the ones the bitmaps give,
+    and only survivors are asked for."""
+    rng = np.random.default_rng(0)
+    h = w = 48
+    kept, held, asked = [], [], []
+    for level in range(3):
+        corners = [(*sorted(rng.integers(0, h, 2) + [0, 12]), *sorted(rng.integers(0, w, 2) + [0, 12]))
+                   for _ in range(30)]
+        masks = np.stack([square(h, w, *c) for c in corners])
+        iou, stab = rng.uniform(0.7, 1.0, 30).astype(np.float32), rng.uniform(0.85, 1.0, 30).astype(np.float32)
+        ok = first_filters(None, iou, stab, area=masks.reshape(30, -1).sum(1))
+        assert (ok == first_filters(masks, iou, stab)).all()
+        masks, iou, stab = masks[ok], iou[ok], stab[ok]
+        kept.append((masks, iou, stab))
+
+        def take(keep, masks=masks):
+            asked.extend(keep.tolist())
+            return masks[keep]
+
+        held.append((take, iou, stab, mask_boxes(masks)))
+    ref, ours = dedupe_levels(kept), dedupe_levels(held)
+    assert [len(x) for x in ours] == [len(x) for x in ref] and sum(len(x) for x in ref[1:]) >= 10
+    assert all((a == b).all() for la, lb in zip(ours, ref) for a, b in zip(la, lb))
+    assert len(asked) < sum(len(k[1]) for k in kept)  # NMS dropped some before any bitmap was made
 
 
 def test_sam_import_error_names_what_is_missing():
