@@ -23,7 +23,11 @@ sentences. Published GPU figures for the same models stand beside them, with the
 Processors, tokenizers and box post-processing are not timed (milliseconds against these).
 
     python benchmarks/cost.py [--only qwen,owlv2,...] [--sam-json benchmarks/results/sam.json] \
-        > benchmarks/results/cost.json
+        [--reuse benchmarks/results/cost.json] > benchmarks/results/cost.json
+
+``--reuse FILE`` takes the rows of the models not in ``--only`` from an earlier run's JSON
+(this machine's), each marked with where it came from, so that a new ``sam.json`` can be
+projected without timing every detector again (``--only ""`` times none).
 """
 
 from __future__ import annotations
@@ -255,15 +259,37 @@ MEASURES = {"qwen": lambda: qwen("2.5"),
             "sam3": sam3}
 
 
+def _committed(path: Path) -> str:
+    """``path`` and the commit that last wrote it (what a reused row was measured at)."""
+    import subprocess
+
+    try:
+        sha = subprocess.run(["git", "log", "-1", "--format=%h", "--", path.name], cwd=path.parent,
+                             capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        sha = ""
+    return f"{path.name} at {sha}" if sha else path.name
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--only", default=",".join(MEASURES))
     ap.add_argument("--sam-json", default=str(Path(__file__).parent / "results" / "sam.json"))
+    ap.add_argument("--reuse", help="an earlier cost.json: the rows of the models not in --only")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rows = mask_sources(Path(a.sam_json))
-    for key in a.only.split(","):
+    only = [k for k in a.only.split(",") if k]
+    if a.reuse:
+        import json
+
+        earlier = json.loads(Path(a.reuse).read_text())["per_call"]
+        where = _committed(Path(a.reuse))
+        for key in MEASURES:
+            if key not in only and key in earlier:
+                rows[key] = dict(earlier[key], reused_from=earlier[key].get("reused_from", where))
+    for key in only:
         print(f"cost: {key}", file=sys.stderr)
         rows[key] = MEASURES[key]()
     v, prompts = SCENE["views"], SCENE["labels"] + SCENE["sentences"]

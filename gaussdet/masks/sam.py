@@ -217,7 +217,6 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
         # low-resolution logits of a mask that passes are kept (a quarter of a megabyte,
         # against 2.9 MB of full-resolution floats), upscaled again if it survives box NMS.
         up = _upscaler(sam.image_encoder.img_size, pred.input_size, (h, w))
-
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
         for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
             stats = []
@@ -251,7 +250,7 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
             pts = build_point_grid(st["points_per_side"]) * np.array([w, h])  # SAM's own grid
             coords = torch.as_tensor(pred.transform.apply_coords(pts, (h, w)), dtype=torch.float32, device=dev)
             kept = reference_levels(coords, h, w) if reference else fast_levels(coords, h, w)
-        return dedupe_levels(kept, boxes, st, update), (h, w)
+            return dedupe_levels(kept, boxes, st, update), (h, w)
 
     return segment
 
