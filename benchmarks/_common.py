@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -21,7 +22,32 @@ def machine() -> dict:
         "threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "speed": speed(),
     }
+
+
+def speed() -> dict:
+    """How fast this machine is right now (about a second): the same machine has run the
+    same code 2-3 times slower on another day, so a run's timings are compared with each
+    other, and with another run's only as far as these agree. ``matmul_gflops``: a 2048^2
+    fp32 product; ``new_memory_gbps`` / ``reused_memory_gbps``: a 256 MB tensor doubled
+    into a fresh tensor (page faults included) and into one already written."""
+    a = torch.randn(2048, 2048)
+    a @ a
+    t = time.perf_counter()
+    for _ in range(4):
+        a @ a
+    gflops = 4 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+    x = torch.ones(64 * 2**20)  # 256 MB
+    out = torch.empty_like(x)
+    rates = []
+    for fresh in (True, False):
+        t = time.perf_counter()
+        for _ in range(3):
+            torch.mul(x, 2, out=torch.empty_like(x) if fresh else out)
+        rates.append(3 * 2 * x.numel() * 4 / (time.perf_counter() - t) / 1e9)
+    return {"matmul_gflops": round(gflops), "new_memory_gbps": round(rates[0], 1),
+            "reused_memory_gbps": round(rates[1], 1)}
 
 
 def emit(obj: dict) -> None:
