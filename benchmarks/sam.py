@@ -11,8 +11,8 @@ the real ones. Each path first segments the image once on a 2x2 grid, so that th
 image is one of a scene's many (the first call of a process also builds oneDNN's kernels
 and faults in its memory). ``kept_masks`` says how many survived, ``decoder_s`` times the
 decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
-segment-anything's own). Random masks are
-large and alike, so box NMS keeps only a few of them: ``mask_check`` compares both paths
+segment-anything's own). Random masks are large and alike, so box NMS keeps only a few of
+them: ``mask_check`` compares both paths
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
 and every kept mask matches with IoU >= 0.99. Also times the image encoder alone, and ``masks_update``
