@@ -16,7 +16,7 @@ from gaussdet.synth.scene import make_scene
 from gaussdet.synth.write import write_scene
 
 ALL = {"masks", "grouping", "view statistics (s)", "view statistics (m)", "view statistics (l)", "kNN graph",
-       "detections (labels)"}
+       "detections (labels)", "label VASD"}
 
 
 @pytest.fixture(scope="module")
@@ -98,9 +98,9 @@ def test_given_masks_and_detections_changed_in_place(work, tmp_path):
     a[2][a[2] >= 0] = 0  # level s merged into one mask
     np.save(f, a)
     again, _ = _run(scene, out2, masks, det)
-    assert again == {"grouping", "view statistics (s)", "view statistics (m)", "view statistics (l)"}
-    # a detection file changed in place: no stage is keyed on it (VASD is made from it on every run),
-    # so nothing is recomputed but the answers follow the new bytes
+    assert again == {"grouping", "view statistics (s)", "view statistics (m)", "view statistics (l)", "label VASD"}
+    # a detection file changed in place: only the label space's VASD is made from it (a
+    # run makes it again anyway; its key keeps a query of the OUT from reading the old one)
     same, res_same = _run(scene, out2, masks, det)
     assert same == set()
     d = json.loads(det.read_text())
@@ -108,7 +108,7 @@ def test_given_masks_and_detections_changed_in_place(work, tmp_path):
     d["annotations"] = [a for a in d["annotations"] if a["category_id"] in keep]  # only the first label detected
     det.write_text(json.dumps(d))
     again, res3 = _run(scene, out2, masks, det)
-    assert again == set()
+    assert again == {"label VASD"}
     changed = [q for q in res_same.results if not np.array_equal(res_same.results[q].scores, res3.results[q].scores)]
     assert changed
     assert all(not res3.results[q].selected.any() for q in list(res3.results)[1:])  # no boxes: nothing selected

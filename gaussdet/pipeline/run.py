@@ -196,7 +196,7 @@ class Pipeline(ViewsStage, Stages, Answers, Outputs):
         det = self.detections("labels", c.labels)
         vasds = self.vasd(stats, det)
         if save_vasd:
-            self.store.save_vasd("labels", vasds)
+            self.save_label_vasd(stats, det, vasds)
         self._label_vasd = vasds
         t = time.perf_counter()
         results = {q: self.label_answer(q, det, vasds) for q in c.query_texts}

@@ -259,12 +259,25 @@ class Stages:
     def label_vasd(self) -> dict[str, VASD]:
         """The label space's VASD (from this run, from OUT, or computed)."""
         if self._label_vasd is None:
-            levels = list(self.groups().levels)
-            v = self.store.load_vasd("labels", levels)
             stats = self.vasd_stats()
-            if v is None or any(x.prompts != list(self.config.labels) or x.ensemble.shape[0] != stats[lv].num_groups
-                                for lv, x in v.items()):
-                v = self.vasd(stats, self.detections("labels", self.config.labels))
-                self.store.save_vasd("labels", v)
-            self._label_vasd = v
+            det = self.detections("labels", self.config.labels)
+            levels = list(stats)
+            self._label_vasd = self.store.cached("label VASD", self.store.vasd_path("labels", levels[0]),
+                                                 self._label_vasd_inputs(stats, det), lambda: self.vasd(stats, det),
+                                                 lambda: self.store.load_vasd("labels", levels),
+                                                 lambda v: self.store.save_vasd("labels", v))
         return self._label_vasd
+
+    def save_label_vasd(self, stats: dict[str, ViewStats], det: Detections, vasds: dict[str, VASD]) -> None:
+        """Keep the label space's VASD in OUT with the key of what it was made from."""
+        st = self.store.stage("label VASD", self.store.vasd_path("labels", next(iter(stats))),
+                              self._label_vasd_inputs(stats, det))
+        if not st.done():  # the same key: the same VASD is there already
+            self.store.keep(st, vasds, lambda v: self.store.save_vasd("labels", v))
+
+    def _label_vasd_inputs(self, stats: dict[str, ViewStats], det: Detections) -> dict:
+        # what the saved VASD was made from, so that a pipeline of another VASD setting,
+        # label assignment or detections on the same OUT makes its own instead of reading it
+        return {"assignment": self.config.label_assignment, "vasd": asdict(self.config.vasd),
+                "labels": list(self.config.labels), "detections": digest(to_coco(det)),
+                "stats": {lv: [array_digest(s.group_ids, s.visibility), list(s.view_names)] for lv, s in stats.items()}}

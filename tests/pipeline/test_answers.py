@@ -3,6 +3,7 @@ from `gaussdet run`, `gaussdet query` and the API (#38)."""
 
 import json
 
+import numpy as np
 import pytest
 
 from gaussdet.cli import main
@@ -100,3 +101,33 @@ def test_a_multi_target_sentence_selects_every_target(tmp_path, capsys):
     assert len(hit) == 1, (hit, multi)
     assert one.selected[~np.isin(inst, hit)].mean() < 0.05
     assert pipe.score(f"all the {plural_label(head)}", votes, 1).selected.sum() == sel.gaussians.sum()
+
+
+def test_a_label_answered_on_a_run_of_another_vasd_setting_uses_its_own_vasd(run_with_giraffe, monkeypatch):
+    """The label space's VASD kept in OUT is read back only by a pipeline of the setting
+    and detections it was made with: another setting (here no SBR) makes its own."""
+    from dataclasses import replace
+
+    from gaussdet.pipeline import stages
+
+    r = run_with_giraffe
+    if not (r["out"] / "run.json").is_file():
+        assert main(["run", str(r["scene"]), "--out", str(r["out"]), "--groups", str(r["ids"]), "--detections",
+                     str(r["dets"]), "--labels", ";".join(r["labels"])]) == 0
+    run = Pipeline.open(r["out"])
+
+    def ensembles(pipe):
+        return [v.ensemble for v in pipe.label_vasd().values()]
+
+    kept = ensembles(run)
+    made = []
+    real = stages.vasd_from_stats
+    monkeypatch.setattr(stages, "vasd_from_stats", lambda *a, **k: made.append(1) or real(*a, **k))
+    assert all(np.array_equal(a, b) for a, b in zip(ensembles(Pipeline.open(r["out"])), kept)) and not made  # read
+
+    cfg = replace(run.config, vasd=replace(run.config.vasd, sbr=False))
+    other = Pipeline(run.scene, cfg, r["out"], progress=False, record=False)
+    got = ensembles(other)
+    assert made and all(np.allclose(a, b) for a, b in
+                        zip(got, ensembles(Pipeline(run.scene, cfg, r["out"] / "fresh", progress=False, record=False))))
+    assert not all(np.allclose(a, b) for a, b in zip(got, kept))
