@@ -10,6 +10,7 @@ SAM 3) is read in any COCO spelling and written as compressed RLE (:mod:`gaussde
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -126,6 +127,17 @@ def to_coco(det: Detections) -> dict:
             anns.append(a)
     return {"info": det.info, "images": images,
             "categories": [{"id": i + 1, "name": p} for i, p in enumerate(det.prompts)], "annotations": anns}
+
+
+def detections_key(det: Detections) -> str:
+    """A content key of ``det`` that a write and a read back keep: the prompts and, per
+    image, its size, boxes (to the file's 3 decimals), labels, scores (5) and masks; not
+    ``info`` (which a read adds to) nor the area (which a read derives from rounded boxes)."""
+    coco = to_coco(det)
+    coco.pop("info")
+    for a in coco["annotations"]:
+        a.pop("area")
+    return hashlib.sha1(json.dumps(coco, sort_keys=True).encode()).hexdigest()
 
 
 def write_coco(path: str | os.PathLike, det: Detections) -> None:

@@ -18,7 +18,7 @@ from gaussdet.errors import GaussDetError
 from gaussdet.grouping.build import build_groups
 from gaussdet.grouping.groups import Groups
 from gaussdet.grouping.importers import load_given_groups
-from gaussdet.io.detections import Detections, to_coco
+from gaussdet.io.detections import Detections, detections_key
 from gaussdet.query.knn import NeighborIndex
 from gaussdet.sources import build_detector, build_refiner, detect, write_masks
 from gaussdet.store import array_digest, digest, features_key
@@ -121,7 +121,7 @@ class Stages:
         ``path`` and reused while the detections and the refiner are the same."""
         if self.config.detector.refine_masks == "off":
             return det
-        key = digest(to_coco(det))
+        key = detections_key(det)
         if key in self._refined:
             return self._refined[key]
         if self._refiner is None:
@@ -279,5 +279,5 @@ class Stages:
         # what the saved VASD was made from, so that a pipeline of another VASD setting,
         # label assignment or detections on the same OUT makes its own instead of reading it
         return {"assignment": self.config.label_assignment, "vasd": asdict(self.config.vasd),
-                "labels": list(self.config.labels), "detections": digest(to_coco(det)),
+                "labels": list(self.config.labels), "detections": detections_key(det),
                 "stats": {lv: [array_digest(s.group_ids, s.visibility), list(s.view_names)] for lv, s in stats.items()}}

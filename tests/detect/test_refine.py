@@ -136,3 +136,33 @@ def test_a_run_refines_the_sentences_boxes(scene, tmp_path, capsys):
     assert main([*args, "--out", str(tmp_path / "bad"), "--refine-masks", "simulated", "--label-maps", "boxes"]) == 2
     err = capsys.readouterr().err
     assert "--label-maps masks" in err and err.count("\n") == 1
+
+
+def test_a_runs_refined_masks_are_kept_until_what_they_are_made_from_changes(scene, tmp_path):
+    """OUT/detections/referring_refined.json is reused by the next run, and made again when
+    the ground truth the simulated refiner reads changes in place (for a model refiner: the
+    images), even though the boxes' file and the sentence are the same."""
+    import shutil
+
+    from gaussdet.grouping.build import GroupingConfig
+    from gaussdet.pipeline import Pipeline
+
+    sc = tmp_path / "scene"
+    shutil.copytree(scene["scene"], sc)
+    gt = scene["gt"]
+    cfg = RunConfig(labels=tuple(gt["object_categories"]), referring=(gt["referring"][0]["sentence"],),
+                    grouping=GroupingConfig(given=str(scene["ids"])),
+                    detector=DetectorConfig(name="simulated", refine_masks="simulated"),
+                    vasd=VASDConfig(label_maps="masks"), views=(gt["eval_frames"][0],))
+
+    def computed():
+        pipe = Pipeline(open_scene(sc), cfg, tmp_path / "out", progress=False, log=lambda *a: None)
+        pipe.run(write_outputs=False)
+        return set(pipe.store.computed)
+
+    assert "masks from boxes (referring)" in computed()
+    assert "masks from boxes (referring)" not in computed()  # the same inputs: reused
+    meta = json.loads((sc / "gt" / "scene.json").read_text())
+    meta["note"] = "edited in place"  # the same path, other bytes
+    (sc / "gt" / "scene.json").write_text(json.dumps(meta))
+    assert "masks from boxes (referring)" in computed()
