@@ -8,6 +8,7 @@
     python benchmarks/vasd.py --part bbox-evidence --keep DIR   # the bbox baseline: rendered-mask vs footprint boxes
     python benchmarks/vasd.py --part filter --keep DIR   # bilateral filter off / spatial sigma 0.5x-4x
     python benchmarks/vasd.py --part repair --keep DIR   # group purity and best-match IoU before / after repair
+    python benchmarks/vasd.py --part answer --keep DIR --variants a,b [--seeds 3,4,5]   # variants on kept runs
 
 quality: the whole pipeline with the SIMULATED detector and masks at default noise, for
 the defaults, the paper's setting and each choice beyond the paper alone and removed,
@@ -152,6 +153,33 @@ def filter_variants(keep: str) -> dict:
     return {"mean": mean, "per_seed": per_seed,
             "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json: "
                     "detector_noise, referring_noise; empty = the defaults)"}
+
+
+def answer_variants(keep: str, variants: tuple[str, ...], seeds: list[int] | None = None) -> dict:
+    """Variants (eval/ablations.py) answered on every kept seed of a quality, bbox-evidence
+    or calibrate run (``ROOT/<preset>_<seed>/scene`` and ``run``; ``seeds``: only these),
+    with the defaults (``gaussdet``) beside them: the finished stages are read back, so only
+    the stages a variant changes and its answers are made."""
+    from gaussdet.eval.ablations import run_variants
+
+    names = tuple(dict.fromkeys(("gaussdet", *variants)))
+    per_seed = {}
+    for root in sorted(p for p in Path(keep).iterdir() if (p / "scene" / "gt" / "scene.json").is_file()):
+        seed = int(root.name.rsplit("_", 1)[1])
+        if seeds is not None and seed not in seeds:
+            continue
+        sd = root / "scene"
+        pipe, gt = _seed_pipeline(root, seed, record=False)
+        table = run_variants(pipe, gt["eval_frames"], root / "ablations", sd / "gt" / "lerf_ovs", sd / "gt" / "ref_lerf",
+                             names)
+        per_seed[root.name] = {v: {k: round(table[v][k], 4) for k in ("lerf_ovs_miou", "ref_lerf_miou", "seconds")}
+                               for v in names}
+    if not per_seed:
+        return {"per_seed": {}}
+    mean = {n: {k: round(float(np.mean([t[n][k] for t in per_seed.values()])), 4) for k in ("lerf_ovs_miou", "ref_lerf_miou")}
+            for n in names}
+    return {"mean": mean, "per_seed": per_seed,
+            "note": "simulated detector and masks (synthetic benchmark) at the preset's noise (gt/scene.json)"}
 
 
 def repair_purity(keep: str) -> dict:
@@ -359,10 +387,10 @@ def latency(n: int = 1_000_000, groups: int = 2000, classes: int = 20) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=["quality", "label-maps", "collect", "bbox-evidence", "filter", "repair", "timing",
-                                       "latency"], required=True)
+    ap.add_argument("--part", choices=["quality", "label-maps", "collect", "bbox-evidence", "filter", "repair", "answer",
+                                       "timing", "latency"], required=True)
     ap.add_argument("--preset", default="cluttered")
-    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--seeds", help="default 0,1,2; --part answer: every kept seed")
     ap.add_argument("--keep", help="keep the scenes and runs under this folder")
     ap.add_argument("--errors", choices=["correlated", "independent"],
                     help="the simulated detectors' errors (gaussdet synth --errors; default: the preset's)")
@@ -370,13 +398,14 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     res = {"benchmark": f"vasd-{args.part}", "machine": machine()}
+    seeds = [int(s) for s in (args.seeds or "0,1,2").split(",")]
     if args.part == "quality":
-        res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep, errors=args.errors,
+        res.update(quality(args.preset, seeds, args.keep, errors=args.errors,
                            variants=tuple(args.variants.split(",")) if args.variants else None))
     elif args.part == "label-maps":
         from gaussdet.eval.ablations import LABEL_MAP_VARIANTS
 
-        res.update(quality(args.preset, [int(s) for s in args.seeds.split(",")], args.keep, "simulated-masks",
+        res.update(quality(args.preset, seeds, args.keep, "simulated-masks",
                            tuple(args.variants.split(",")) if args.variants else LABEL_MAP_VARIANTS))
     elif args.part == "collect":
         if not args.keep:
@@ -394,6 +423,11 @@ def main() -> None:
         if not args.keep:
             raise SystemExit("--part repair needs --keep DIR (the quality run's folder)")
         res.update(repair_purity(args.keep))
+    elif args.part == "answer":
+        if not args.keep or not args.variants:
+            raise SystemExit("--part answer needs --keep DIR (kept runs) and --variants")
+        res.update(answer_variants(args.keep, tuple(args.variants.split(",")),
+                                   [int(s) for s in args.seeds.split(",")] if args.seeds else None))
     elif args.part == "timing":
         res.update(timing())
     else:

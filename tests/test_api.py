@@ -129,11 +129,13 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     base = ["run", "scene", "--out", "o", "--labels", "a;b"]
     d = run_config(build_parser().parse_args(base))
     assert d.preset == "default" and d.vasd.occlusion_aware and d.vasd.repair is not None
-    assert d.query.referring_prior == "gate" and d.query.view_neighbors == 12 and d.query.view_transfer
+    # the referring prior and the view transfer are off: they fail the worst-case rule on the calibrated preset
+    assert d.query.referring_prior == "off" and d.query.view_neighbors == 12 and not d.query.view_transfer
     p = run_config(build_parser().parse_args([*base, "--paper"]))
     assert p.preset == "paper" and not p.vasd.occlusion_aware and p.vasd.repair is None
     assert p.query.referring_prior == "off" and p.query.view_neighbors == 0 and not p.query.view_transfer
-    assert not run_config(build_parser().parse_args([*base, "--no-view-transfer"])).query.view_transfer
+    assert run_config(build_parser().parse_args([*base, "--view-transfer"])).query.view_transfer
+    assert run_config(build_parser().parse_args([*base, "--referring-prior", "gate"])).query.referring_prior == "gate"
     assert d.query.count_objects and not p.query.count_objects
     assert not run_config(build_parser().parse_args([*base, "--no-count-objects"])).query.count_objects
     assert run_config(build_parser().parse_args([*base, "--paper", "--count-objects"])).query.count_objects
@@ -169,7 +171,7 @@ def test_a_run_json_from_before_the_view_transfer_keeps_what_it_ran(tmp_path):
 
     from gaussdet.config import RunConfig
 
-    d = RunConfig(labels=("a",)).to_dict()
+    d = RunConfig(labels=("a",)).chosen(view_transfer=True).to_dict()
     assert d["query"]["view_transfer"] is True and d["query"]["count_objects"] is True
     del d["query"]["view_transfer"], d["query"]["count_objects"]
     (tmp_path / "run.json").write_text(json.dumps(d))

@@ -88,13 +88,15 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="group repair keeps a split part only when this share of its Gaussians have most of their 8 "
                         "nearest voting neighbours on its label (default: 0.6; 0: split on votes alone)")
     p.add_argument("--referring-prior", choices=["gate", "soft", "off"],
-                   help="a sentence's groups must score for its head category (default: gate; off with --paper)")
+                   help="a sentence's groups must score for its head category (default: off: it shuts out the "
+                        "object where the detector misreads its category from most views)")
     p.add_argument("--view-neighbors", type=int,
                    help="answer view-dependent sentences ('the leftmost mug') in each view from this many nearest "
                         "views (default: 12; 0 with --paper: one 3D answer)")
     p.add_argument("--view-transfer", action=argparse.BooleanOptionalAction, default=None,
                    help="carry each near view's answer to a view-dependent sentence to the view asked by its rank "
-                        "among the head category's groups, left to right (default: on; off with --paper)")
+                        "among the head category's groups, left to right (default: off: it does not pay where the "
+                        "detectors' errors persist across views)")
     p.add_argument("--presence-threshold", type=share,
                    help="a text is answered 'not here' when no group, at any level, scores this (its label share "
                         "over its largest share, background included; default: the measured operating point, "

@@ -17,11 +17,12 @@ instance masks where a mask detector gives them), ``refine-masks`` (and every bo
 a mask made one by a promptable segmenter: the simulated refiner on simulated detections,
 SAM 2 otherwise), ``count-objects`` (a sentence keeps as many objects as it names).
 
-Each beyond-the-paper choice removed from the defaults: ``no-votes``, ``no-occlusion``,
+Each beyond-the-paper choice removed from a run that has it: ``no-votes``, ``no-occlusion``,
 ``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-count-objects``,
 ``no-transfer`` (view-dependent votes from the near views as they are, not carried by rank;
-``transfer`` turns it back on in a run that had it off); ``presence-<t>``: "not here" below a
-dominant share of t instead of the default's. ``a+b``: both, in turn.
+``transfer`` turns it on, as the defaults have it off); ``presence-<t>``: "not here" below a
+dominant share of t instead of the default's. ``a+b``: both, in turn (``gaussdet+prior-gate``:
+the defaults with the referring prior, which they leave off).
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.
@@ -44,10 +45,11 @@ from gaussdet.vasd.repair import RepairConfig
 DEFAULT_VARIANTS = ("gaussdet", "paper", "no-sbr", "topk-20", "topk-0", "bbox", "kmeans", "occlusion-aware", "repair",
                     "sum-norm")
 FILTER_VARIANTS = ("no-filter", "sigma-0.5", "sigma-2", "sigma-4")
-# The synthetic benchmark's full table: the defaults, the paper and every single K of its
-# ensemble (0 = all views), each choice beyond the paper alone and removed.
-BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12", "no-votes",
-                      "no-occlusion", "no-repair", "no-prior", "no-views", "no-transfer")
+# The synthetic benchmark's full table: the defaults, the paper, each choice beyond the
+# paper alone on it, each default removed, and the two choices off by default added.
+BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair", "prior-gate", "views-12",
+                      "paper+views-12+transfer", "count-objects", "paper+presence-0.95", "no-votes", "no-occlusion",
+                      "no-repair", "no-views", "no-count-objects", "presence-0.5", "gaussdet+prior-gate", "transfer")
 PAPER_ABLATIONS = ("no-sbr", "single-label", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes",
                    "occlusion-aware", "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).

@@ -42,15 +42,19 @@ class QueryConfig:
     topk: int | None = None  # a single K instead of the ensemble (ablation)
     # A referring sentence's groups weighted by its head category's label score (beyond
     # the paper): "off", "gate" (groups scoring >= prior_threshold for the category only)
-    # or "soft" (multiplied by that score).
-    referring_prior: str = "gate"
+    # or "soft" (multiplied by that score). Off by default: where the detector misreads a
+    # category from most views, as real ones do, the gate shuts out the sentence's own
+    # object (the calibrated preset, docs/benchmarks.md).
+    referring_prior: str = "off"
     prior_threshold: float = 0.5
     # A view-dependent sentence ("the leftmost mug") answered in each output view from the
     # view_neighbors views nearest it (beyond the paper; 0 = off, one 3D answer for all).
     view_neighbors: int = 12
     # ... with each near view's votes carried to the output view by the rank of the group
-    # it names among the head category's (query/viewpoint.py; beyond the paper).
-    view_transfer: bool = True
+    # it names among the head category's (query/viewpoint.py; beyond the paper). Off by
+    # default: it ranks the groups the label VASD gives the category, which errors that
+    # persist across views get wrong, and on the calibrated preset it does not pay.
+    view_transfer: bool = False
     # "Not here" (beyond the paper): a text is answered with nothing when no group, at any
     # level, scores presence_threshold (its label share over its largest share, background
     # included): some group must hold the text as its dominant label. The paper's rule is

@@ -111,8 +111,8 @@ def test_a_budget_run_answers_leftmost_and_rightmost_in_views_the_detector_never
     for lv, vis in p.output_visibility(cam).items():
         assert np.array_equal(vis, p.vasd_stats()[lv].visibility[2])
     iou = {}
-    for var in ("gaussdet", "no-transfer"):
+    for var in ("transfer", "gaussdet"):  # the defaults: no transfer
         run_variants(p, gt["eval_frames"], tmp_path / "ev", None, None, (var,))
         r = evaluate_ref_lerf(tmp_path / "ev" / var / "masks", sd / "gt" / "ref_lerf", frames=gt["eval_frames"])
         iou[var] = np.mean([i["iou"] for i in r["items"] if i["sentence"] in sents])
-    assert iou["gaussdet"] > 0.9 and iou["no-transfer"] < 0.5, iou
+    assert iou["transfer"] > 0.9 and iou["gaussdet"] < 0.5, iou
