@@ -20,8 +20,9 @@ vectorised against the pair-by-pair loop it replaced. Prints one JSON object.
 
 SAM 2 (``--models sam2_tiny sam2_large``, any of tiny, small, base-plus, large): the generator
 of ``gaussdet masks --source sam2`` (transformers' ``Sam2Model`` at the released size, random
-weights shaped the same way, the same thresholds), seconds an image and its encoder alone;
-it has no other implementation here to compare masks with.
+weights shaped the same way, the same thresholds), seconds an image and its encoder alone,
+against the same generator through transformers' batch ``post_process_masks`` with every
+mask's bitmap held until box NMS (``reference``), and the same masks check.
 
     python benchmarks/sam.py [--threads 2] [--models vit_b vit_h sam2_tiny sam2_large] [--grid 32]
 """
@@ -92,25 +93,38 @@ def sam2_model(size: str):
 
 
 def time_sam2(size: str, grid: int, img: np.ndarray) -> dict:
-    """Seconds an image of ``gaussdet masks --source sam2``'s generator (the encoder alone too)."""
+    """Seconds an image of ``gaussdet masks --source sam2``'s generator against its
+    ``reference`` path (transformers' batch upscaling, every bitmap held), same run; the
+    encoder alone too, and the masks of both on the 12x12 check."""
     from gaussdet.masks.sam2 import sam2_segmenter
 
     model, proc = sam2_model(size)
-    sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=2),
-                   update=LOWERED_UPDATE)(img)  # warm-up: a 2x2 grid
-    seg = sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=grid),
-                         update=LOWERED_UPDATE)
-    t = time.perf_counter()
-    layers, _ = seg(img)
-    total = time.perf_counter() - t
+    out = {}
+    for label, ref in (("fast", False), ("reference", True)):
+        sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=2),
+                       update=LOWERED_UPDATE, reference=ref)(img)  # warm-up: a 2x2 grid
+        seg = sam2_segmenter(model_obj=model, processor=proc, settings=dict(LOWERED, points_per_side=grid),
+                             update=LOWERED_UPDATE, reference=ref)
+        t = time.perf_counter()
+        layers, _ = seg(img)
+        out[label] = (time.perf_counter() - t, layers)
     px = proc(images=img, return_tensors="pt")["pixel_values"]
     with torch.no_grad():
         t = time.perf_counter()
         model.get_image_embeddings(px)
         t_enc = time.perf_counter() - t
-    return {"seconds_per_image": round(total, 1), "encoder_s": round(t_enc, 1),
+    ok, worst = same_masks(out["fast"][1], out["reference"][1])
+    check = {ref: sam2_segmenter(model_obj=model, processor=proc, settings=CHECK, update=CHECK_UPDATE,
+                                 reference=ref)(img)[0] for ref in (False, True)}
+    check_ok, check_worst = same_masks(check[False], check[True])
+    return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
+            "speedup": round(out["reference"][0] / out["fast"][0], 2), "encoder_s": round(t_enc, 1),
             "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 1),
-            "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), layers)}}
+            "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), out["fast"][1])},
+            "same_masks": ok and check_ok, "worst_mask_iou": round(min(worst, check_worst), 5),
+            "mask_check": {"grid": "12x12", "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"),
+                                                                                         check[False])},
+                           "same_masks": check_ok, "worst_mask_iou": round(check_worst, 5)}}
 
 
 def same_masks(a, b) -> tuple[bool, float]:

@@ -24,7 +24,7 @@ from PIL import Image
 
 from gaussdet.errors import GaussDetError
 from gaussdet.masks.langsplat import write_mask_files
-from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, stability_score
+from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, mask_boxes, stability_score
 from gaussdet.utils.hf import hf_model
 
 DEFAULT_MODEL = "facebook/sam2.1-hiera-large"
@@ -60,46 +60,81 @@ def write_sam2_masks(scene, out_dir, model: str | None = None, device: str | Non
 
 
 def sam2_segmenter(model: str | None = None, device: str | None = None, settings: dict | None = None,
-                   update: dict | None = None, model_obj=None, processor=None, batch: int = 16):
+                   update: dict | None = None, model_obj=None, processor=None, batch: int = 16,
+                   reference: bool = False):
     """``segment(image [H, W, 3] uint8) -> (layers, (h, w))`` for
     :func:`~gaussdet.masks.langsplat.write_mask_files`, SAM 2 loaded once (or given as
     ``model_obj`` / ``processor``). settings / update: the generator's thresholds (default
     :data:`~gaussdet.masks.sam.SETTINGS`, :data:`~gaussdet.masks.sam.UPDATE`). ``batch``:
-    grid points decoded at once (each holds three full-resolution logit maps)."""
+    grid points decoded at once. ``reference``: every mask upscaled by the processor's
+    ``post_process_masks`` and held at full resolution until box NMS (the same masks,
+    slower: the benchmark's and the tests' comparison)."""
     sam2, processor = hf_model("SAM 2", model or DEFAULT_MODEL, "Sam2Model", "Sam2Processor", model_obj, processor,
                                device, role="mask source", extra="sam2")
     st = dict(SETTINGS if settings is None else settings)
     dev = sam2.device
+
+    def decoded(img, h, w):
+        """(batch's low-res logits [B, 3, 256, 256] on the CPU, predicted IoU [B, 3]) per batch of grid points."""
+        inputs = processor(images=Image.fromarray(img), return_tensors="pt")
+        sizes = inputs["original_sizes"]
+        embeddings = sam2.get_image_embeddings(inputs["pixel_values"].to(dev, sam2.dtype))
+        points = _point_grid(st["points_per_side"]) * np.array([w, h])
+        for start in range(0, len(points), batch):
+            pts = points[start : start + batch]
+            prompt = processor(original_sizes=sizes, input_points=[[[p.tolist()] for p in pts]],
+                               input_labels=[[[1] for _ in pts]], return_tensors="pt")
+            out = sam2(image_embeddings=embeddings, input_points=prompt["input_points"].to(dev),
+                       input_labels=prompt["input_labels"].to(dev), multimask_output=True)
+            yield out.pred_masks[0].float().cpu(), out.iou_scores[0].float().cpu().numpy(), sizes
+
+    def reference_levels(img, h, w):
+        kept = [([], [], []) for _ in range(3)]
+        for low, iou, sizes in decoded(img, h, w):
+            logits = processor.post_process_masks(low[None], sizes, binarize=False)[0].numpy()  # [B, 3, h, w]
+            for k in range(3):  # level k: each point's k-th multimask output
+                lg = logits[:, k]
+                masks, stab = lg > 0.0, stability_score(lg, 0.0, 1.0)
+                ok = first_filters(masks, iou[:, k], stab, st)
+                for part, x in zip(kept[k], (masks, iou[:, k], stab)):
+                    part.append(x[ok])
+        empty = (np.zeros((0, h, w), bool), np.zeros(0, np.float32), np.zeros(0, np.float32))
+        return [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
+
+    def fast_levels(img, h, w):
+        # Only a mask whose predicted IoU passes is upscaled, one at a time, and only its
+        # low-resolution logits are kept (a quarter of a megabyte, against 0.7 MB of bitmap
+        # at 986x728): upscaled again if it survives box NMS.
+        def up(lg):  # post_process_masks for one mask: 256x256 straight to the image's size
+            return torch.nn.functional.interpolate(lg[None, None], (h, w), mode="bilinear", align_corners=False)[0, 0]
+
+        kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
+        for low, iou, _ in decoded(img, h, w):
+            for b, k in zip(*np.nonzero(iou >= st["pred_iou_thresh"])):  # grid order within each level
+                full = up(low[b, k])
+                m = (full > 0.0).numpy()
+                hi, lo = int((full > 1.0).sum()), int((full > -1.0).sum())
+                stab = np.float64(hi) / max(lo, 1)  # stability_score's arithmetic
+                if first_filters(None, iou[b, k : k + 1], np.array([stab]), st, area=np.array([m.sum()]))[0]:
+                    for part, x in zip(kept[k], (low[b, k].clone(), iou[b, k], stab, mask_boxes(m[None])[0])):
+                        part.append(x)
+
+        def take(lows):
+            def masks(keep):
+                return np.stack([(up(lows[i]) > 0.0).numpy() for i in keep]) if len(keep) else np.zeros((0, h, w), bool)
+            return masks
+
+        return [(take(lows), np.asarray(iou, np.float32), np.asarray(stab, np.float64),
+                 np.asarray(box, np.float64).reshape(-1, 4)) for lows, iou, stab, box in kept]
 
     def segment(img):
         if img.shape[0] > 1080:  # LangSplat: downscale to 1080p
             s = 1080 / img.shape[0]
             img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), 1080), Image.BILINEAR))
         h, w = img.shape[:2]
-        inputs = processor(images=Image.fromarray(img), return_tensors="pt")
-        sizes = inputs["original_sizes"]
-        kept = [([], [], []) for _ in range(3)]
         with torch.no_grad():
-            embeddings = sam2.get_image_embeddings(inputs["pixel_values"].to(dev, sam2.dtype))
-            points = _point_grid(st["points_per_side"]) * np.array([w, h])
-            for start in range(0, len(points), batch):
-                pts = points[start : start + batch]
-                prompt = processor(original_sizes=sizes, input_points=[[[p.tolist()] for p in pts]],
-                                   input_labels=[[[1] for _ in pts]], return_tensors="pt")
-                out = sam2(image_embeddings=embeddings, input_points=prompt["input_points"].to(dev),
-                           input_labels=prompt["input_labels"].to(dev), multimask_output=True)
-                logits = processor.post_process_masks(out.pred_masks.float().cpu(), sizes, binarize=False)[0]
-                logits = logits.numpy()  # [B, 3, h, w]
-                iou = out.iou_scores[0].float().cpu().numpy()  # [B, 3]
-                for k in range(3):  # level k: each point's k-th multimask output
-                    lg = logits[:, k]
-                    masks, stab = lg > 0.0, stability_score(lg, 0.0, 1.0)
-                    ok = first_filters(masks, iou[:, k], stab, st)
-                    for part, x in zip(kept[k], (masks, iou[:, k], stab)):
-                        part.append(x[ok])
-        empty = (np.zeros((0, h, w), bool), np.zeros(0, np.float32), np.zeros(0, np.float32))
-        kept = [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
-        return dedupe_levels(kept, settings=st, update=update), (h, w)
+            kept = reference_levels(img, h, w) if reference else fast_levels(img, h, w)
+            return dedupe_levels(kept, settings=st, update=update), (h, w)
 
     return segment
 

@@ -86,6 +86,26 @@ def test_sam2_generator_keeps_what_the_model_predicts_at_each_grid_point():
             assert best >= 0.99
 
 
+@pytest.mark.parametrize("nms", [0.99, 1.0])
+def test_sam2_generator_holds_low_resolution_masks_and_keeps_the_same_masks(nms):
+    """The generator upscales a mask only when its predicted IoU passes and holds only its
+    low-resolution logits until box NMS: the same layers, bit for bit, as the processor's
+    batch upscaling with every bitmap held (``reference``), with a stability filter that
+    drops most masks and, at 0.99, box NMS that drops most of the rest."""
+    model, proc = tiny_sam2()
+    img = np.random.default_rng(1).integers(0, 255, (75, 101, 3), dtype=np.uint8)
+    st = dict(sam_source.SETTINGS, points_per_side=6, pred_iou_thresh=0.5, stability_score_thresh=0.9,
+              box_nms_thresh=nms, min_mask_region_area=0)
+    up = dict(sam_source.UPDATE, iou_thr=1.0, score_thr=-10.0, inner_thr=0.0)
+    fast, shape = sam2_segmenter(model_obj=model, processor=proc, settings=st, update=up)(img)
+    ref, _ = sam2_segmenter(model_obj=model, processor=proc, settings=st, update=up, reference=True)(img)
+    assert shape == (75, 101) and [len(x) for x in fast] == [len(x) for x in ref]
+    assert all(np.array_equal(a, b) for la, lb in zip(fast, ref) for a, b in zip(la, lb))
+    opened = dict(st, stability_score_thresh=-1.0, box_nms_thresh=1.0)
+    everything, _ = sam2_segmenter(model_obj=model, processor=proc, settings=opened, update=up)(img)
+    assert 3 <= len(fast[0]) < len(everything[0]) == 108  # kept and dropped masks: the check is not vacuous
+
+
 def test_sam2_masks_through_a_run(tmp_path, monkeypatch):
     """#40: `gaussdet run SCENE --mask-source sam2 --checkpoint FOLDER` (a tiny SAM 2 saved
     by save_pretrained, loaded by the real loading code) writes a LangSplat mask file for
