@@ -136,8 +136,8 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     assert p.query.referring_prior == "off" and p.query.view_neighbors == 0 and not p.query.view_transfer
     assert run_config(build_parser().parse_args([*base, "--view-transfer"])).query.view_transfer
     assert run_config(build_parser().parse_args([*base, "--referring-prior", "gate"])).query.referring_prior == "gate"
-    assert d.query.count_objects and not p.query.count_objects
-    assert not run_config(build_parser().parse_args([*base, "--no-count-objects"])).query.count_objects
+    assert not d.query.count_objects and not p.query.count_objects  # off, as the worst-case rule has it
+    assert run_config(build_parser().parse_args([*base, "--count-objects"])).query.count_objects
     assert run_config(build_parser().parse_args([*base, "--paper", "--count-objects"])).query.count_objects
     assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds
     assert d.grouping.cluster.vote_candidates == 2 and p.grouping.cluster.vote_candidates == 1
@@ -171,7 +171,7 @@ def test_a_run_json_from_before_the_view_transfer_keeps_what_it_ran(tmp_path):
 
     from gaussdet.config import RunConfig
 
-    d = RunConfig(labels=("a",)).chosen(view_transfer=True).to_dict()
+    d = RunConfig(labels=("a",)).chosen(view_transfer=True, count_objects=True).to_dict()
     assert d["query"]["view_transfer"] is True and d["query"]["count_objects"] is True
     del d["query"]["view_transfer"], d["query"]["count_objects"]
     (tmp_path / "run.json").write_text(json.dumps(d))

@@ -104,7 +104,8 @@ def run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--count-objects", action=argparse.BooleanOptionalAction, default=None,
                    help="a sentence that names one object ('the red mug') or n ('the two mugs') selects at most that "
                         "many, the connected parts of its selection with the most score; 'all the mugs' and plurals "
-                        "select every one (default: on; off with --paper)")
+                        "select every one (default: off: it fails the worst-case rule on one seed of the cluttered "
+                        "preset)")
     p.add_argument("--label-maps", choices=["boxes", "masks"],
                    help="what a detection paints into its view's label map: its instance mask where the detector gives "
                         "one (SAM 3, a COCO file with segmentation) or always its box (default: boxes; masks did not "

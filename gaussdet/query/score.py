@@ -63,8 +63,9 @@ class QueryConfig:
     presence_threshold: float = 0.95
     # A sentence naming one object (or n) selects at most that many: the connected parts of
     # the selection with the largest score sums (beyond the paper; "all the mugs" and
-    # plurals select every part). Chosen on the simulated benchmark (docs/benchmarks.md).
-    count_objects: bool = True
+    # plurals select every part). Off by default: with the prior and the view transfer off,
+    # removing it raised the cluttered preset's Ref-LeRF past the worst-case rule on one seed.
+    count_objects: bool = False
 
     _constraints = {"threshold": Real(0, 1), "select_threshold": Real(0, 1), "prior_threshold": Real(0, 1),
                     "presence_threshold": Real(0, 1),
