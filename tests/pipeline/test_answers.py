@@ -67,8 +67,9 @@ def test_query_remove_refuses_to_write_over_an_input(run_with_giraffe, capsys):
 
 
 def test_a_multi_target_sentence_selects_every_target(tmp_path, capsys):
-    """#38: "both X" / "all the X" selects every object it names; the simulated referring
-    detector boxes each visible target, and every one of its groups passes."""
+    """#38: with --count-objects, "both X" / "all the X" selects every object it names (the
+    simulated referring detector boxes each visible target, and every one of its groups
+    passes) and "the X" one of them."""
     import numpy as np
 
     from gaussdet.query.targets import parse_targets, plural_label
@@ -86,7 +87,7 @@ def test_a_multi_target_sentence_selects_every_target(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(sc), "--out", str(out), "--groups", str(ids), "--mask-source", "simulated", "--detector",
                  "simulated", "--labels", ";".join(gt["object_categories"]), "--referring", multi["sentence"],
-                 "--output-views", gt["eval_frames"][0]]) == 0
+                 "--output-views", gt["eval_frames"][0], "--count-objects"]) == 0  # an option, off by default
     sel = Pipeline.open(out).query(multi["sentence"])
     assert not sel.empty
     hit = [t for t in multi["instances"] if sel.gaussians[inst == t].mean() > 0.5]
