@@ -67,8 +67,8 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
     ``model_obj`` / ``processor``). settings / update: the generator's thresholds (default
     :data:`~gaussdet.masks.sam.SETTINGS`, :data:`~gaussdet.masks.sam.UPDATE`). ``batch``:
     grid points decoded at once. ``reference``: every mask upscaled by the processor's
-    ``post_process_masks`` and held at full resolution until box NMS (the same masks,
-    slower: the benchmark's and the tests' comparison)."""
+    ``post_process_masks`` and held at full resolution until box NMS (the same masks: the
+    benchmark's and the tests' comparison)."""
     sam2, processor = hf_model("SAM 2", model or DEFAULT_MODEL, "Sam2Model", "Sam2Processor", model_obj, processor,
                                device, role="mask source", extra="sam2")
     st = dict(SETTINGS if settings is None else settings)
@@ -102,26 +102,37 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
         return [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
 
     def fast_levels(img, h, w):
-        # Only a mask whose predicted IoU passes is upscaled, one at a time, and only its
-        # low-resolution logits are kept (a quarter of a megabyte, against 0.7 MB of bitmap
-        # at 986x728): upscaled again if it survives box NMS.
-        def up(lg):  # post_process_masks for one mask: 256x256 straight to the image's size
-            return torch.nn.functional.interpolate(lg[None, None], (h, w), mode="bilinear", align_corners=False)[0, 0]
+        # A batch's masks whose predicted IoU passes are upscaled together (one interpolation,
+        # as the processor does), scored, and only the low-resolution logits and box of one that
+        # passes are kept (a quarter of a megabyte, against 0.7 MB of bitmap at 986x728):
+        # upscaled again if it survives box NMS.
+        def up(lg):  # post_process_masks: 256x256 straight to the image's size, [n, 256, 256] -> [n, h, w]
+            return torch.nn.functional.interpolate(lg[:, None], (h, w), mode="bilinear", align_corners=False)[:, 0]
 
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
         for low, iou, _ in decoded(img, h, w):
-            for b, k in zip(*np.nonzero(iou >= st["pred_iou_thresh"])):  # grid order within each level
-                full = up(low[b, k])
-                m = (full > 0.0).numpy()
-                hi, lo = int((full > 1.0).sum()), int((full > -1.0).sum())
-                stab = np.float64(hi) / max(lo, 1)  # stability_score's arithmetic
-                if first_filters(None, iou[b, k : k + 1], np.array([stab]), st, area=np.array([m.sum()]))[0]:
-                    for part, x in zip(kept[k], (low[b, k].clone(), iou[b, k], stab, mask_boxes(m[None])[0])):
-                        part.append(x)
+            rows, levels = np.nonzero(iou >= st["pred_iou_thresh"])  # grid order within each level
+            if not len(rows):
+                continue
+            lows = low[torch.as_tensor(rows), torch.as_tensor(levels)]
+            full = up(lows)
+            masks = full > 0.0
+            hi, lo = (full > 1.0).sum((1, 2)).numpy(), (full > -1.0).sum((1, 2)).numpy()
+            stab = hi / np.maximum(lo, 1)  # stability_score's arithmetic
+            ok = first_filters(None, iou[rows, levels], stab, st, area=masks.sum((1, 2)).numpy())
+            if not ok.any():
+                continue
+            boxes = mask_boxes(masks[torch.as_tensor(ok)].numpy())
+            del full, masks
+            for j, box in zip(np.nonzero(ok)[0], boxes):
+                for part, x in zip(kept[levels[j]], (lows[j].clone(), iou[rows[j], levels[j]], stab[j], box)):
+                    part.append(x)
 
         def take(lows):
-            def masks(keep):
-                return np.stack([(up(lows[i]) > 0.0).numpy() for i in keep]) if len(keep) else np.zeros((0, h, w), bool)
+            def masks(keep):  # 16 at a time, as they were decoded
+                parts = [(up(torch.stack([lows[i] for i in keep[c : c + batch]])) > 0.0).numpy()
+                         for c in range(0, len(keep), batch)]
+                return np.concatenate(parts) if parts else np.zeros((0, h, w), bool)
             return masks
 
         return [(take(lows), np.asarray(iou, np.float32), np.asarray(stab, np.float64),
