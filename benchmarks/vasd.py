@@ -426,8 +426,7 @@ def main() -> None:
     elif args.part == "answer":
         if not args.keep or not args.variants:
             raise SystemExit("--part answer needs --keep DIR (kept runs) and --variants")
-        res.update(answer_variants(args.keep, tuple(args.variants.split(",")),
-                                   [int(s) for s in args.seeds.split(",")] if args.seeds else None))
+        res.update(answer_variants(args.keep, tuple(args.variants.split(",")), seeds if args.seeds else None))
     elif args.part == "timing":
         res.update(timing())
     else:

@@ -115,14 +115,12 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
             if not len(rows):
                 continue
             lows = low[torch.as_tensor(rows), torch.as_tensor(levels)]
-            full = up(lows)
-            masks = full > 0.0
-            hi, lo = (full > 1.0).sum((1, 2)).numpy(), (full > -1.0).sum((1, 2)).numpy()
-            stab = hi / np.maximum(lo, 1)  # stability_score's arithmetic
-            ok = first_filters(None, iou[rows, levels], stab, st, area=masks.sum((1, 2)).numpy())
+            full = up(lows).numpy()
+            masks, stab = full > 0.0, stability_score(full, 0.0, 1.0)
+            ok = first_filters(masks, iou[rows, levels], stab, st)
             if not ok.any():
                 continue
-            boxes = mask_boxes(masks[torch.as_tensor(ok)].numpy())
+            boxes = mask_boxes(masks[ok])
             del full, masks
             for j, box in zip(np.nonzero(ok)[0], boxes):
                 for part, x in zip(kept[levels[j]], (lows[j].clone(), iou[rows[j], levels[j]], stab[j], box)):
