@@ -213,10 +213,11 @@ class RunConfig:
                repair: bool | None = None, repair_coherence: float | None = None, referring_prior: str | None = None,
                view_neighbors: int | None = None, view_transfer: bool | None = None,
                label_maps: str | None = None, presence_threshold: float | None = None,
-               count_objects: bool | None = None) -> "RunConfig":
+               count_objects: bool | None = None, label_nms: float | None = None) -> "RunConfig":
         """This config under the paper's preset when ``paper`` (:meth:`paper`), then each
         explicit choice that is not None over it: an explicit choice beats the preset.
-        The bbox baseline assigns whole groups, so it never repairs them."""
+        The bbox baseline assigns whole groups, so it never repairs them. label_nms: an IoU,
+        0 for off."""
         cfg = self.paper() if paper else self
         v, q, g = cfg.vasd, cfg.query, cfg.grouping
         if vote_candidates is not None:
@@ -231,6 +232,8 @@ class RunConfig:
             v = replace(v, repair=None)
         if label_maps is not None:
             v = replace(v, label_maps=label_maps)
+        if label_nms is not None:
+            v = replace(v, label_nms=label_nms or None)
         if referring_prior is not None:
             q = replace(q, referring_prior=referring_prior)
         if view_neighbors is not None:

@@ -11,6 +11,12 @@ Beyond the paper, a detection that carries an instance mask (SAM 3, a COCO file 
 ``segmentation``) can paint its mask instead of its box (``masks=True``): the same
 order, so a label falls on the object's own pixels, not on whatever else its box holds.
 A mask is resampled to the map by nearest neighbour at pixel centres.
+
+Also beyond the paper, and off by default (``nms_iou``): where boxes of different labels
+overlap by more than an IoU, only the higher-scoring is painted, as a detector's
+class-agnostic NMS keeps one label for one object. A detector asked for "candle" boxes
+a bottle too, and painted smallest-on-top either box can win; the bottle's own box scores
+higher. An image whose detections have no scores (Qwen2.5-VL) is painted as it is.
 """
 
 from __future__ import annotations
@@ -18,22 +24,28 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
+from gaussdet.boxes import box_iou
 from gaussdet.io.detections import ImageDetections
 from gaussdet.utils.colors import group_colors
 
 
-def build_label_map(det: ImageDetections, width: int, height: int, masks: bool = False) -> np.ndarray:
+def build_label_map(det: ImageDetections, width: int, height: int, masks: bool = False,
+                    nms_iou: float | None = None) -> np.ndarray:
     """int32 [height, width] map of prompt indices, -1 = background.
 
     Args:
         det: boxes [K, 4] xyxy in the image's pixels (``det.width`` x ``det.height``),
-            and optionally K instance masks.
+            scores [K], and optionally K instance masks.
         width, height: resolution of the map (boxes are scaled from the image size).
         masks: paint a detection's mask where it has one (its box otherwise).
+        nms_iou: drop a box when a higher-scoring box of another label overlaps it by more
+            than this IoU (None: paint every box, the paper's).
     """
     lm = np.full((height, width), -1, np.int32)
     if len(det) == 0:
         return lm
+    if nms_iou is not None:
+        det = det.take(cross_label_nms(det.boxes, det.labels, det.scores, nms_iou))
     sx = width / det.width if det.width else 1.0
     sy = height / det.height if det.height else 1.0
     b = det.boxes.astype(np.float64) * [sx, sy, sx, sy]
@@ -54,6 +66,23 @@ def build_label_map(det: ImageDetections, width: int, height: int, masks: bool =
         else:
             lm[m[yi][:, xi]] = det.labels[i]
     return lm
+
+
+def cross_label_nms(boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Indices (ascending) of the boxes that no higher-scoring box of another label overlaps
+    by more than ``iou``; all of them when any score is missing (NaN).
+    boxes: [K, 4] xyxy; labels: [K]; scores: [K]."""
+    k = len(boxes)
+    if k < 2 or not np.isfinite(scores).all():
+        return np.arange(k)
+    order = np.argsort(-scores, kind="stable")
+    ov = box_iou(boxes[order].astype(np.float64), boxes[order].astype(np.float64))
+    rival = (ov > iou) & (labels[order][:, None] != labels[order][None, :])
+    keep = np.ones(k, bool)
+    for i in range(k):  # greedy: only a kept box suppresses
+        if keep[i]:
+            keep[i + 1 :] &= ~rival[i, i + 1 :]
+    return np.sort(order[keep])
 
 
 def label_map_image(lm: np.ndarray, prompts: list[str], image: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:

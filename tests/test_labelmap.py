@@ -62,3 +62,25 @@ def test_masks_paint_the_object_not_its_box():
     d.masks = [None, encode(small)]  # a detection without a mask paints its box
     lm = build_label_map(d, 20, 10, masks=True)
     assert (lm[0:10, 0:12][~small[0:10, 0:12]] == 0).all()
+
+
+def test_cross_label_nms_paints_the_higher_scoring_label_of_one_object():
+    # a bottle (label 0, 0.9) also boxed as "candle" (label 1, 0.4), slightly smaller: painted
+    # smallest on top, the candle would win; with the NMS the bottle's own box does
+    boxes = [[2, 1, 12, 9], [3, 1, 12, 9], [14, 2, 18, 6]]
+    d = ImageDetections(np.asarray(boxes, np.float32), np.array([0, 1, 1]), np.array([0.9, 0.4, 0.3]), 20, 10)
+    assert build_label_map(d, 20, 10)[5, 6] == 1
+    lm = build_label_map(d, 20, 10, nms_iou=0.5)
+    assert lm[5, 6] == 0 and lm[4, 15] == 1  # the other candle overlaps nothing: kept
+    assert build_label_map(d, 20, 10, nms_iou=0.95)[5, 6] == 1  # IoU 0.9: not above 0.95
+
+
+def test_cross_label_nms_keeps_same_label_boxes_and_unscored_images():
+    from gaussdet.labelmap import cross_label_nms
+
+    b = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [0, 0, 10, 10], [20, 20, 30, 30]], float)
+    # 1 (label 1) suppresses 0 and 2 (label 0); a suppressed box suppresses nothing
+    assert cross_label_nms(b, np.array([0, 1, 0, 1]), np.array([0.5, 0.9, 0.4, 0.1]), 0.5).tolist() == [1, 3]
+    assert cross_label_nms(b, np.array([0, 0, 0, 1]), np.array([0.5, 0.9, 0.4, 0.1]), 0.5).tolist() == [0, 1, 2, 3]
+    nan = np.array([0.5, np.nan, 0.4, 0.1])  # Qwen2.5-VL gives no scores: nothing to rank by
+    assert cross_label_nms(b, np.array([0, 1, 0, 1]), nan, 0.5).tolist() == [0, 1, 2, 3]

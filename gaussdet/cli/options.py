@@ -78,6 +78,9 @@ def bounded(convert, expected: str, ok, bound: str):
 view_size = bounded(int, "a number of pixels", lambda n: 16 <= n <= 8192, "image sides must be in 16..8192 pixels, got {x}")
 fov = bounded(float, "degrees", lambda f: 10.0 <= f <= 150.0, "the field of view must be in 10..150 degrees, got {v}")
 share = bounded(float, "a share from 0 to 1", lambda f: 0.0 <= f <= 1.0, "the share must be in 0..1, got {v}")
+# cross-label NMS: an IoU, or 'off' (read as 0)
+label_nms = bounded(lambda v: 0.0 if v == "off" else float(v), "an IoU from 0 to 1 or 'off'",
+                    lambda f: 0.0 <= f <= 1.0, "the IoU must be in 0..1 (or 'off'), got {v}")
 view_count = bounded(int, "a number of views", lambda n: n >= 1, "the number of views must be >= 1, got {x}")
 _model_count = bounded(int, "a number of views or 'all'", lambda n: n >= 1,
                        "the number of model views must be >= 1, got {x}")

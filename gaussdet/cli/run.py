@@ -9,8 +9,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from gaussdet.cli.options import (LABEL_ASSIGNMENTS, MASK_SOURCES, REFINERS, SAM_MODELS, SEGMENT_FORMATS, command,
-                                  detector_config, detector_options, generate_config, generate_options, model_views,
-                                  scene_config, scene_options, seed_option, set_threads, share, split, threads_option)
+                                  detector_config, detector_options, generate_config, generate_options, label_nms,
+                                  model_views, scene_config, scene_options, seed_option, set_threads, share, split,
+                                  threads_option)
 from gaussdet.cli.stages import vote_candidates_option
 from gaussdet.errors import GaussDetError
 
@@ -110,6 +111,10 @@ def run_options(p: argparse.ArgumentParser) -> None:
                    help="what a detection paints into its view's label map: its instance mask where the detector gives "
                         "one (SAM 3, a COCO file with segmentation) or always its box (default: boxes; masks did not "
                         "pay on every seed of the simulated benchmark, docs/benchmarks.md)")
+    p.add_argument("--label-nms", type=label_nms, metavar="IOU|off",
+                   help="where boxes of different labels overlap by more than this IoU, a label map paints only the "
+                        "higher-scoring one (a class-agnostic NMS: a detector asked for 'candle' boxes the bottle "
+                        "too); images without scores (Qwen2.5-VL) are painted as they are (default: off)")
     p.add_argument("--refine-masks", default="off", choices=REFINERS,
                    help="boxes without masks (a VLM's, a box detector's) become masks: each box prompts SAM 2 or SAM "
                         "3's tracker on its image (Grounded-SAM's recipe; implies --label-maps masks); simulated: the "
@@ -151,7 +156,8 @@ def run_config(args) -> RunConfig:
                      repair=args.repair, repair_coherence=args.repair_coherence,
                      referring_prior=args.referring_prior, view_neighbors=args.view_neighbors,
                      view_transfer=args.view_transfer, label_maps=args.label_maps,
-                     presence_threshold=args.presence_threshold, count_objects=args.count_objects)
+                     presence_threshold=args.presence_threshold, count_objects=args.count_objects,
+                     label_nms=args.label_nms)
     if args.refine_masks == "off":
         return cfg
     # refined masks are for the label maps: masks unless --label-maps says otherwise (then an error)

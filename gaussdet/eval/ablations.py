@@ -51,7 +51,8 @@ BENCHMARK_VARIANTS = ("gaussdet", "paper", "votes", "occlusion-aware", "repair",
                       "paper+views-12+transfer", "count-objects", "paper+presence-0.95", "no-votes", "no-occlusion",
                       "no-repair", "no-views", "no-count-objects", "presence-0.5", "gaussdet+prior-gate", "transfer")
 PAPER_ABLATIONS = ("no-sbr", "single-label", "topk-", "bbox", "kmeans", "sum-norm", "no-filter", "sigma-", "votes",
-                   "occlusion-aware", "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects")
+                   "occlusion-aware", "repair", "prior-", "views-", "label-masks", "refine-masks", "count-objects",
+                   "label-nms")
 # Label maps from masks against boxes (a mask detector: simulated-masks, SAM 3).
 # refine-masks: the boxes without masks (the sentences') refined to masks as well.
 LABEL_MAP_VARIANTS = ("gaussdet", "paper", "label-masks", "gaussdet+label-masks", "refine-masks",
@@ -120,6 +121,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, query=replace(q, presence_threshold=float(name[9:])))
     if name in ("count-objects", "no-count-objects"):
         return replace(cfg, query=replace(q, count_objects=name == "count-objects"))
+    if name.startswith("label-nms"):  # label-nms, label-nms-0.7: cross-label NMS at that IoU (default 0.5)
+        return replace(cfg, vasd=replace(v, label_nms=float(name[10:] or 0.5)))
     if name == "transfer":
         return replace(cfg, query=replace(q, view_transfer=True))
     if name == "no-transfer":

@@ -142,7 +142,7 @@ class Answers:
             stats = self.vasd_stats()[lv]
             if lv not in self._label_votes:  # per level: only a grouped Gaussian has votes
                 self._label_votes[lv] = gaussian_votes(stats, self.detections("labels", self.config.labels),
-                                                         self.config.vasd.masks)
+                                                         self.config.vasd.masks, self.config.vasd.label_nms)
             votes, means = self._label_votes[lv], self.scene.gaussians.means
             ids, G = stats.group_ids, stats.num_groups
             own = (votes.argmax(1) == col) & (votes.sum(1) > 0) & (ids >= 0)

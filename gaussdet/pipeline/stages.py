@@ -215,7 +215,7 @@ class Stages:
         for lv, vs in stats.items():
             # the parts keep each view's valid Gaussians and significance, so these votes are
             # the repaired stats' too: kept for the view transfer's category centres
-            self._label_votes[lv] = votes = gaussian_votes(vs, det, self.config.vasd.masks)
+            self._label_votes[lv] = votes = gaussian_votes(vs, det, self.config.vasd.masks, self.config.vasd.label_nms)
             out[lv] = repaired_stats(vs, split_groups(vs.group_ids, votes, means, rc))
             if out[lv].num_groups != vs.num_groups:  # said when it split something
                 self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")

@@ -53,15 +53,15 @@ class RepairConfig:
                 raise ConfigError(f"repair {name} must be in [0, 1], got {getattr(self, name)}")
 
 
-def gaussian_votes(stats, det: Detections, masks: bool = False) -> np.ndarray:
+def gaussian_votes(stats, det: Detections, masks: bool = False, nms_iou: float | None = None) -> np.ndarray:
     """[N, 1 + C] per Gaussian: significance-weighted label-map votes summed over the
-    views in which it is valid (column 0 = background); masks as in ``sample_votes``."""
+    views in which it is valid (column 0 = background); masks and nms_iou as in ``sample_votes``."""
     C1 = len(det.prompts) + 1
     n = len(stats.group_ids)
     out = np.zeros(n * C1, np.float64)
     for v, name in enumerate(stats.view_names):
         w, h = stats.sizes[v]
-        lab = build_label_map(det.images[name], w, h, masks)[stats.py[v], stats.px[v]] + 1
+        lab = build_label_map(det.images[name], w, h, masks, nms_iou)[stats.py[v], stats.px[v]] + 1
         out += np.bincount(stats.gid[v].astype(np.int64) * C1 + lab, weights=stats.sig[v], minlength=n * C1)
     return out.reshape(n, C1)
 

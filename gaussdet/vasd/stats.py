@@ -38,6 +38,8 @@ class VASDConfig:
     its box (the paper's). The first two are beyond the paper. label_space: ``all`` (every
     label painted into one label map, the paper's method) or ``single`` (each label's VASD from
     its own boxes alone, the query and the background: the paper's single-label ablation).
+    label_nms: where boxes of different labels overlap by more than this IoU, the label map
+    paints the higher-scoring only (beyond the paper; None = off, every box painted).
     """
 
     opacity_threshold: float = 0.1
@@ -48,12 +50,15 @@ class VASDConfig:
     repair: RepairConfig | None = field(default_factory=RepairConfig)
     label_maps: str = "boxes"  # masks cost 0.010 LeRF-OVS on a dense seed (docs/benchmarks.md): not the default
     label_space: str = "all"
+    label_nms: float | None = None
 
     def __post_init__(self):
         if self.label_maps not in LABEL_MAPS:
             raise ConfigError(f"label_maps must be one of {', '.join(LABEL_MAPS)}, got '{self.label_maps}'")
         if self.label_space not in ("all", "single"):
             raise ConfigError(f"label_space must be 'all' or 'single', got '{self.label_space}'")
+        if self.label_nms is not None and not 0 < self.label_nms <= 1:
+            raise ConfigError(f"label_nms must be an IoU in (0, 1] or None (off), got {self.label_nms}")
         if not self.ks or any(k < 0 for k in self.ks):
             raise ConfigError(f"ks must be non-empty, each >= 0 (0 = all views), got {self.ks}")
         if not (0 <= self.significance_threshold < 1 and 0 <= self.opacity_threshold < 1):
@@ -61,7 +66,7 @@ class VASDConfig:
 
     def paper(self) -> "VASDConfig":
         """The paper's choices: isolated-groups significance, groups as clustered."""
-        return replace(self, occlusion_aware=False, repair=None, label_maps="boxes")
+        return replace(self, occlusion_aware=False, repair=None, label_maps="boxes", label_nms=None)
 
     @property
     def masks(self) -> bool:

@@ -37,10 +37,12 @@ class VASD:
         return self.per_k[self.ks.index(topk)]
 
 
-def sample_votes(stats: ViewStats, det: Detections, masks: bool = False) -> np.ndarray:
+def sample_votes(stats: ViewStats, det: Detections, masks: bool = False, nms_iou: float | None = None) -> np.ndarray:
     """[V, G, 1 + C]: per view and group, significance-weighted counts of the label-map
     values under the floored centres of its valid Gaussians (column 0 = background);
-    masks: label maps paint instance masks where detections carry them."""
+    masks: label maps paint instance masks where detections carry them; nms_iou: boxes of
+    different labels overlapping by more than this paint the higher-scoring only
+    (:func:`~gaussdet.labelmap.build_label_map`)."""
     C = len(det.prompts)
     G = stats.num_groups
     votes = np.zeros((len(stats.view_names), G, C + 1), np.float64)
@@ -49,7 +51,7 @@ def sample_votes(stats: ViewStats, det: Detections, masks: bool = False) -> np.n
         if d is None:
             raise GaussDetError(f"no detections for view '{name}' (the detection file must cover every view)")
         w, h = stats.sizes[v]
-        lm = build_label_map(d, w, h, masks)
+        lm = build_label_map(d, w, h, masks, nms_iou)
         g = stats.group_ids[stats.gid[v]]
         lab = lm[stats.py[v], stats.px[v]] + 1
         votes[v] = np.bincount(g * (C + 1) + lab, weights=stats.sig[v], minlength=G * (C + 1)).reshape(G, C + 1)
@@ -75,7 +77,7 @@ def aggregate(votes: np.ndarray, visibility: np.ndarray, ks: tuple[int, ...], sb
 
 
 def vasd_from_stats(stats: ViewStats, det: Detections, cfg: VASDConfig = VASDConfig()) -> VASD:
-    votes = sample_votes(stats, det, cfg.masks)
+    votes = sample_votes(stats, det, cfg.masks, cfg.label_nms)
     per_k = aggregate(votes, stats.visibility, cfg.ks, cfg.sbr)
     return VASD(stats.level, list(det.prompts), tuple(cfg.ks), per_k, per_k.mean(0), votes)
 

@@ -20,5 +20,8 @@ def test_presence_and_refine_variants():
     assert (back.detector.refine_masks, back.vasd.label_maps) == ("off", "boxes")
     paper = variant_config(BASE, "refine-masks")  # alone: on the paper's setting
     assert paper.preset == "paper" and paper.detector.refine_masks == "simulated"
+    assert variant_config(BASE, "gaussdet+label-nms").vasd.label_nms == 0.5
+    nms = variant_config(BASE, "label-nms-0.7")  # alone: on the paper's setting
+    assert nms.preset == "paper" and nms.vasd.label_nms == 0.7
     with pytest.raises(GaussDetError, match="unknown ablation variant"):
         variant_config(BASE, "presence")

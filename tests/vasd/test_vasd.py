@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+from gaussdet.errors import ConfigError
 from gaussdet.io.cameras import Camera, intrinsics, look_at
 from gaussdet.io.detections import Detections, ImageDetections
 from gaussdet.io.gaussians import GaussianModel
@@ -67,6 +68,21 @@ def test_vasd_votes_sbr_and_topk():
     v3 = vasd_from_stats(vs, bg, VASDConfig(sbr=False))
     assert v3.ensemble[1].sum() == 0.0  # nothing but background: an empty distribution without SBR
 
+
+
+def test_label_nms_votes_for_the_higher_scoring_of_two_labels_on_one_object():
+    m, gids = two_blobs()
+    cs = cams(5)
+    vs = compute_view_stats(scene_tensors(m), cs, gids, "0", progress=False)
+    # the left blob boxed as a mug (0.9) and, a little smaller, as a bowl (0.3): the bowl is painted on top
+    det = Detections(["mug", "bowl"], {c.name: ImageDetections(np.array([[0, 0, 32, 48], [1, 1, 32, 48]], np.float32),
+                                                               np.array([0, 1]), np.array([0.9, 0.3]), 64, 48)
+                                       for c in cs})
+    assert vasd_from_stats(vs, det).ensemble[0].argmax() == 2
+    assert vasd_from_stats(vs, det, VASDConfig(label_nms=0.5)).ensemble[0].argmax() == 1
+    assert VASDConfig(label_nms=0.5).paper().label_nms is None  # the paper paints every box
+    with pytest.raises(ConfigError, match="label_nms"):
+        VASDConfig(label_nms=0.0)
 
 def test_aggregate_topk_ranks_views_by_visibility_and_clamps():
     votes = np.zeros((3, 1, 3))
