@@ -258,10 +258,18 @@ def grid(preset: str, seeds: list[int], mask_fractions: list[int], detect_fracti
         per_seed[seed] = {"views": n_views, "budgets": rows}
     return {"preset": preset, "seeds": seeds, "mean": _means(per_seed, seeds, "masks all, detector all"),
             "per_seed": per_seed,
-            "note": "simulated detector and masks at default noise (errors independent across views); each budget "
+            "note": f"simulated detector and masks at the preset's noise ({_noise(preset)}); each budget "
                     "takes the first views of the views stage's coverage order; masks scored at the evaluation "
                     "frames whether or not the models saw them; calls: SAM images and Qwen2.5-VL calls (one a "
                     "view and prompt)"}
+
+
+def _noise(preset: str) -> str:
+    """What a preset's simulated errors are like, for a result's note."""
+    from gaussdet.synth.scene import PRESETS
+
+    return ("errors that persist across views, gt/scene.json" if PRESETS[preset].errors is not None else
+            "errors independent across views")
 
 
 def split(keep: str, fractions: list[int], preset: str, seeds: list[int]) -> dict:
