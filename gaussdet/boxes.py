@@ -1,5 +1,5 @@
 """Axis-aligned box geometry shared by detectors, SAM masks, VASD and the synthetic checks:
-IoU and (class-wise) greedy non-maximum suppression."""
+IoU and greedy non-maximum suppression: plain, class-wise and across labels."""
 
 from __future__ import annotations
 
@@ -37,3 +37,21 @@ def classwise_nms(boxes, labels, scores, iou):
         idx = np.nonzero(labels == c)[0]
         keep.extend(idx[nms(boxes[idx], scores[idx], iou)].tolist())
     return np.sort(np.asarray(keep, np.int64))
+
+
+def cross_label_nms(boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Indices (ascending) of the boxes that no higher-scoring box of another label overlaps
+    by more than ``iou``; all of them when any score is missing (NaN).
+    boxes: [K, 4] xyxy; labels: [K]; scores: [K]."""
+    k = len(boxes)
+    if k < 2 or not np.isfinite(scores).all():
+        return np.arange(k)
+    order = np.argsort(-scores, kind="stable")
+    b = boxes[order].astype(np.float64)
+    ov = box_iou(b, b)
+    rival = (ov > iou) & (labels[order][:, None] != labels[order][None, :])
+    keep = np.ones(k, bool)
+    for i in range(k):  # greedy: only a kept box suppresses
+        if keep[i]:
+            keep[i + 1 :] &= ~rival[i, i + 1 :]
+    return np.sort(order[keep])

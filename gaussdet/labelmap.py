@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
-from gaussdet.boxes import box_iou
+from gaussdet.boxes import cross_label_nms
 from gaussdet.io.detections import ImageDetections
 from gaussdet.utils.colors import group_colors
 
@@ -66,23 +66,6 @@ def build_label_map(det: ImageDetections, width: int, height: int, masks: bool =
         else:
             lm[m[yi][:, xi]] = det.labels[i]
     return lm
-
-
-def cross_label_nms(boxes: np.ndarray, labels: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
-    """Indices (ascending) of the boxes that no higher-scoring box of another label overlaps
-    by more than ``iou``; all of them when any score is missing (NaN).
-    boxes: [K, 4] xyxy; labels: [K]; scores: [K]."""
-    k = len(boxes)
-    if k < 2 or not np.isfinite(scores).all():
-        return np.arange(k)
-    order = np.argsort(-scores, kind="stable")
-    ov = box_iou(boxes[order].astype(np.float64), boxes[order].astype(np.float64))
-    rival = (ov > iou) & (labels[order][:, None] != labels[order][None, :])
-    keep = np.ones(k, bool)
-    for i in range(k):  # greedy: only a kept box suppresses
-        if keep[i]:
-            keep[i + 1 :] &= ~rival[i, i + 1 :]
-    return np.sort(order[keep])
 
 
 def label_map_image(lm: np.ndarray, prompts: list[str], image: np.ndarray | None = None, alpha: float = 0.55) -> np.ndarray:

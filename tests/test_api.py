@@ -139,7 +139,7 @@ def test_defaults_are_the_best_measured_and_paper_is_one_flag():
     assert not d.query.count_objects and not p.query.count_objects  # off, as the worst-case rule has it
     assert run_config(build_parser().parse_args([*base, "--count-objects"])).query.count_objects
     assert run_config(build_parser().parse_args([*base, "--paper", "--count-objects"])).query.count_objects
-    assert d.vasd.label_nms is None and p.vasd.label_nms is None  # an option: the worst-case rule is not yet run
+    assert d.vasd.label_nms is None and p.vasd.label_nms is None  # an option: with it on, group repair fails the rule
     assert run_config(build_parser().parse_args([*base, "--label-nms", "0.3"])).vasd.label_nms == 0.3
     assert run_config(build_parser().parse_args([*base, "--label-nms", "off"])).vasd.label_nms is None
     assert p.vasd.ks == d.vasd.ks and p.vasd.significance_threshold == 0.2  # the paper's ensemble and thresholds

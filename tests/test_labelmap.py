@@ -76,7 +76,7 @@ def test_cross_label_nms_paints_the_higher_scoring_label_of_one_object():
 
 
 def test_cross_label_nms_keeps_same_label_boxes_and_unscored_images():
-    from gaussdet.labelmap import cross_label_nms
+    from gaussdet.boxes import cross_label_nms
 
     b = np.array([[0, 0, 10, 10], [1, 1, 10, 10], [0, 0, 10, 10], [20, 20, 30, 30]], float)
     # 1 (label 1) suppresses 0 and 2 (label 0); a suppressed box suppresses nothing

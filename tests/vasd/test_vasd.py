@@ -69,7 +69,6 @@ def test_vasd_votes_sbr_and_topk():
     assert v3.ensemble[1].sum() == 0.0  # nothing but background: an empty distribution without SBR
 
 
-
 def test_label_nms_votes_for_the_higher_scoring_of_two_labels_on_one_object():
     m, gids = two_blobs()
     cs = cams(5)
@@ -83,6 +82,7 @@ def test_label_nms_votes_for_the_higher_scoring_of_two_labels_on_one_object():
     assert VASDConfig(label_nms=0.5).paper().label_nms is None  # the paper paints every box
     with pytest.raises(ConfigError, match="label_nms"):
         VASDConfig(label_nms=0.0)
+
 
 def test_aggregate_topk_ranks_views_by_visibility_and_clamps():
     votes = np.zeros((3, 1, 3))
