@@ -14,7 +14,10 @@ arithmetic is done here in another order, exactly (no approximation, the same we
   [256, 56] matrix instead of a [256, 128] projection and back;
 - masks are upscaled only for prompts with a mask whose predicted IoU can pass the
   generator's first filter (the filters of :func:`~gaussdet.masks.sam.levels_from_multimask`
-  drop every other mask whatever its pixels).
+  drop every other mask whatever its pixels);
+- the products that meet the image tokens go through :func:`gaussdet.utils.onednn.linear`
+  (oneDNN's float32 matmul, about twice MKL's on AMD CPUs), the image tokens passed as
+  the weight, so that neither side is copied or transposed.
 
 The result equals ``MaskDecoder(..., multimask_output=True)`` up to float rounding
 (checked against it in ``tests/masks/test_sam_decoder.py`` and ``benchmarks/sam.py``).
@@ -26,6 +29,8 @@ import math
 
 import torch
 import torch.nn.functional as F
+
+from gaussdet.utils.onednn import linear
 
 
 @torch.no_grad()
@@ -101,10 +106,12 @@ def _token_to_image(attn, q, keys, keyed):
     wk = attn.k_proj.weight.view(n, -1, attn.embedding_dim)  # [n, d, 256]
     qk = (qh @ wk).flatten(1, 2)  # [B, n*T, 256]
     bias = (qh * attn.k_proj.bias.view(n, 1, -1)).sum(-1).flatten(1)  # [B, n*T]
-    # image tokens on the left: a transposed [B, 4096, 256] operand would be copied whole
-    scores = (keyed @ qk.transpose(1, 2)).transpose(1, 2) + bias[..., None]
-    w = torch.softmax(scores / math.sqrt(qh.shape[-1]), -1)  # [B, n*T, 4096]
-    mixed = (w @ keys).unflatten(1, (n, -1))  # [B, n, T, 256]
+    scale = math.sqrt(qh.shape[-1])
+    mixed = []
+    for b in range(len(qk)):  # the image tokens are the products' weights: [4096, 256] read as it lies
+        w = torch.softmax((linear(qk[b], keyed[b]) + bias[b, :, None]) / scale, -1)  # [n*T, 4096]
+        mixed.append(linear(w, keys[b].T))  # [n*T, 256]
+    mixed = torch.stack(mixed).unflatten(1, (n, -1))  # [B, n, T, 256]
     wv = attn.v_proj.weight.view(n, -1, attn.embedding_dim)  # [n, d, 256]
     out = mixed @ wv.transpose(1, 2) + attn.v_proj.bias.view(n, 1, -1)  # rows of w sum to 1
     return attn.out_proj(out.transpose(1, 2).flatten(2))
@@ -113,7 +120,8 @@ def _token_to_image(attn, q, keys, keyed):
 def _image_to_token(attn, image_q, tokens_k, tokens_v, residual):
     """Image tokens image_q [B or 1, 4096, 256] attending to prompt tokens [B, T, 256],
     contracted through the tokens: the image side meets [256, n*T] and [n*T, 256] only.
-    Returns residual [B or 1, 4096, 256] + the attention, in one product."""
+    Returns residual [B or 1, 4096, 256] + the attention, in one product (into residual
+    itself when it holds B prompts' tokens)."""
     n, B = attn.num_heads, tokens_k.shape[0]
     kh = _heads(attn.k_proj(tokens_k), n)  # [B, n, T, d]
     vh = _heads(attn.v_proj(tokens_v), n)
@@ -121,16 +129,19 @@ def _image_to_token(attn, image_q, tokens_k, tokens_v, residual):
     wq = attn.q_proj.weight.view(n, d, -1)  # [n, d, 256]
     qk = (kh @ wq).flatten(1, 2)  # [B, n*T, 256]
     bias = (kh * attn.q_proj.bias.view(n, 1, d)).sum(-1).flatten(1)  # [B, n*T]
-    if image_q.shape[0] == 1 < B:  # shared image tokens: one product for all prompts, no expanded copy
-        scores = (qk.flatten(0, 1) @ image_q[0].T).view(B, -1, image_q.shape[1])
+    if image_q.shape[0] == 1:  # shared image tokens: one product for all prompts, no expanded copy
+        scores = linear(qk.flatten(0, 1), image_q[0]).view(B, -1, image_q.shape[1])
     else:
-        scores = qk @ image_q.transpose(1, 2)  # [B, n*T, 4096]
+        scores = torch.stack([linear(qk[b], image_q[b]) for b in range(B)])  # [B, n*T, 4096]
     scores = (scores + bias[..., None]).div_(math.sqrt(d))
     w = _softmax_tokens(scores.view(B, n, -1, scores.shape[-1]))  # over the T tokens of each head
     wo = attn.out_proj.weight.view(-1, n, d).permute(1, 2, 0)  # [n, d, 256]
     # the output bias rides on the values: each head's weights over the tokens sum to 1
     vo = (vh @ wo).flatten(1, 2) + attn.out_proj.bias / n  # [B, n*T, 256]
-    return torch.baddbmm(residual.expand(B, -1, -1), w.flatten(1, 2).transpose(1, 2), vo)
+    w = w.flatten(1, 2).transpose(1, 2)
+    if residual.shape[0] == B:  # the prompts' own image tokens, not read again: added to in place
+        return residual.baddbmm_(w, vo)
+    return torch.baddbmm(residual.expand(B, -1, -1), w, vo)
 
 
 def _softmax_tokens(s):
@@ -175,22 +186,28 @@ def _upscale(up, keys, rows, hyper):
     conv1, norm, act1, conv2, act2 = up
     b, n = len(rows), keys.shape[1]
     side = math.isqrt(n)
-    w1 = conv1.weight.permute(0, 2, 3, 1).flatten(1)  # [256, (a, b, 64)]
-    w2 = conv2.weight.permute(0, 2, 3, 1).flatten(1)  # [64, (a', b', 32)]
+    w1 = conv1.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a, b, 64), 256]
+    w2 = conv2.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a', b', 32), 64]
     b1, b2 = conv1.bias.repeat(4), conv2.bias.repeat(4)
-    out = keys.new_empty(b, n * 16, 3)
+    fused = _exact_gelu(act2)
+    out = keys.new_empty(b, 3, n * 16)
     for i, r in enumerate(rows.tolist()):
-        x = torch.addmm(b1, keys[r], w1).view(n, 4, -1)
+        x = linear(keys[r], w1, b1).view(n, 4, -1)
         x = _gelu_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d: channels
-        x = _gelu_(act2, torch.addmm(b2, x.view(-1, x.shape[-1]), w2))  # [(pixel, a, b), (a', b', 32)]
-        torch.mm(x.view(n * 16, -1), hyper[i].T, out=out[i])
-    lg = out.view(b, side, side, 2, 2, 2, 2, 3)  # (i, j, a, b, a', b', mask)
-    return lg.permute(0, 7, 1, 3, 5, 2, 4, 6).reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
+        x = linear(x.view(-1, x.shape[-1]), w2, b2, gelu=fused)  # [(pixel, a, b), (a', b', 32)]
+        x = x if fused else act2(x)
+        out[i] = linear(hyper[i], x.view(n * 16, -1))  # [3, (pixel, a, b, a', b')]
+    lg = out.view(b, 3, side, side, 2, 2, 2, 2)  # (mask, i, j, a, b, a', b')
+    return lg.permute(0, 1, 2, 4, 6, 3, 5, 7).reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
+
+
+def _exact_gelu(act) -> bool:
+    return isinstance(act, torch.nn.GELU) and act.approximate == "none"
 
 
 def _gelu_(act, x):
     """``act(x)`` in place for the exact GELU SAM uses (any other activation: ``act(x)``)."""
-    if isinstance(act, torch.nn.GELU) and act.approximate == "none":
+    if _exact_gelu(act):
         return torch.ops.aten.gelu_(x)
     return act(x)
 

@@ -8,7 +8,9 @@ attention's additive mask and ``torch.nn.functional.scaled_dot_product_attention
 does the rest in one fused kernel. The arithmetic is the same up to float rounding
 (``softmax(s q k^T + R) v`` with ``R[q, (kh, kw)] = rel_h[q, kh] + rel_w[q, kw]``);
 ``tests/masks/test_sam_model.py`` checks the embedding against the module's own
-``forward``. Everything else (patch embedding, windows, MLPs, neck) is the module's.
+``forward``. The linear layers (qkv, projection, MLP with its GELU fused) go through
+:func:`gaussdet.utils.onednn.linear`, about twice MKL's speed on this project's CPUs;
+everything else (patch embedding, windows, norms, neck) is the module's.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from gaussdet.utils.onednn import linear
 
 
 @torch.no_grad()
@@ -31,17 +35,18 @@ def image_embedding(encoder, x: torch.Tensor) -> torch.Tensor:
     x = encoder.patch_embed(x)
     if encoder.pos_embed is not None:
         x = x + encoder.pos_embed
+    buffers = {}  # the global blocks' relative-position masks, 805 MB each for ViT-B: one buffer
     for blk in encoder.blocks:
         shortcut = x
         x = blk.norm1(x)
         if blk.window_size > 0:
             h, w = x.shape[1], x.shape[2]
             x, pad = window_partition(x, blk.window_size)
-        x = _attention(blk.attn, x)
+        x = _attention(blk.attn, x, buffers)
         if blk.window_size > 0:
             x = window_unpartition(x, blk.window_size, pad, (h, w))
         x = shortcut.add_(x)  # the block's input is not read again
-        x = x + blk.mlp(blk.norm2(x))
+        x = x + _mlp(blk.mlp, blk.norm2(x))
     return encoder.neck(x.permute(0, 3, 1, 2))
 
 
@@ -59,18 +64,36 @@ def set_image(predictor, image: np.ndarray) -> None:
     predictor.is_image_set = True
 
 
-def _attention(attn, x: torch.Tensor) -> torch.Tensor:
-    """segment-anything's ``Attention.forward``: x [B, H, W, C] -> [B, H, W, C]."""
+def _attention(attn, x: torch.Tensor, buffers: dict | None = None) -> torch.Tensor:
+    """segment-anything's ``Attention.forward``: x [B, H, W, C] -> [B, H, W, C]. buffers:
+    reused for the masks by shape (fresh memory of that size costs page faults on a CPU)."""
     from segment_anything.modeling.image_encoder import get_rel_pos
 
     b, h, w, _ = x.shape
     n = attn.num_heads
-    q, k, v = attn.qkv(x).reshape(b, h * w, 3, n, -1).permute(2, 0, 3, 1, 4).unbind(0)  # [B, n, HW, d]
+    qkv = linear(x, attn.qkv.weight, attn.qkv.bias)
+    q, k, v = qkv.reshape(b, h * w, 3, n, -1).permute(2, 0, 3, 1, 4).unbind(0)  # [B, n, HW, d]
     mask = None
     if attn.use_rel_pos:
         rq = q.reshape(b * n, h, w, -1)
         rel_h = torch.einsum("bhwc,hkc->bhwk", rq, get_rel_pos(h, h, attn.rel_pos_h))
         rel_w = torch.einsum("bhwc,wkc->bhwk", rq, get_rel_pos(w, w, attn.rel_pos_w))
-        mask = (rel_h[..., :, None] + rel_w[..., None, :]).reshape(b, n, h * w, h * w)  # [B, n, (qh, qw), (kh, kw)]
+        # written in order: the einsums' outputs are not contiguous, and a broadcast sum keeps
+        # their layout, so reshaping it would copy the whole mask once more
+        shape = (b * n, h, w, h, w)
+        mask = buffers.get(shape) if buffers is not None else None
+        if mask is None:
+            mask = q.new_empty(shape)
+            if buffers is not None:
+                buffers[shape] = mask
+        torch.add(rel_h[..., :, None], rel_w[..., None, :], out=mask)
+        mask = mask.view(b, n, h * w, h * w)  # [B, n, (qh, qw), (kh, kw)]
     out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=attn.scale)
-    return attn.proj(out.transpose(1, 2).reshape(b, h, w, -1))
+    return linear(out.transpose(1, 2).reshape(b, h, w, -1), attn.proj.weight, attn.proj.bias)
+
+
+def _mlp(mlp, x: torch.Tensor) -> torch.Tensor:
+    """segment-anything's ``MLPBlock``: lin2(act(lin1(x))), the exact GELU fused into lin1."""
+    if isinstance(mlp.act, torch.nn.GELU) and mlp.act.approximate == "none":
+        return linear(linear(x, mlp.lin1.weight, mlp.lin1.bias, gelu=True), mlp.lin2.weight, mlp.lin2.bias)
+    return linear(mlp.act(linear(x, mlp.lin1.weight, mlp.lin1.bias)), mlp.lin2.weight, mlp.lin2.bias)

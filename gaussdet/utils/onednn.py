@@ -1,0 +1,47 @@
+"""Float32 matrix products through oneDNN on a CPU.
+
+For float32 ``torch.matmul`` and ``F.linear`` call MKL's sgemm, which on AMD CPUs takes
+its AVX2 path: about 130 GFLOPS on this project's two EPYC (AVX-512) cores, against
+220-300 for oneDNN's float32 matmul on the same products (``benchmarks/sam.py`` times the
+SAM stage both ways). Both are IEEE float32 products, errors ~1e-7 relative; only the
+blocking, so the order of the sums, differs. Anything else (a GPU, another dtype,
+autograd) goes through ``F.linear``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+_OK = None
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, gelu: bool = False,
+           onednn: bool | None = None) -> torch.Tensor:
+    """``F.linear(x, weight, bias)``, then the exact (erf) GELU when ``gelu``.
+
+    x: [..., K]; weight: [N, K] (any strides); bias: [N] or None. Returns [..., N].
+    onednn: force the path (None: oneDNN where it applies, see :func:`available`).
+    """
+    use = _applies(x, weight, bias) if onednn is None else onednn
+    if use:
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu" if gelu else "none", [],
+                                                  "none" if gelu else "")
+    y = F.linear(x, weight, bias)
+    return F.gelu(y) if gelu else y
+
+
+def available() -> bool:
+    """oneDNN's linear is in this torch build."""
+    global _OK
+    if _OK is None:
+        _OK = bool(torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+    return _OK
+
+
+def _applies(x, weight, bias) -> bool:
+    if not available() or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32:
+        return False
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
+        return False
+    return x.dim() >= 2 and x.stride(-1) == 1
