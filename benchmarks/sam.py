@@ -11,8 +11,9 @@ the real ones. Each path first segments the image once on a 2x2 grid, so that th
 image is one of a scene's many (the first call of a process also builds oneDNN's kernels
 and faults in its memory). ``kept_masks`` says how many survived, ``decoder_s`` times the
 decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
-segment-anything's own). Random masks are large and alike, so box NMS keeps only a few of
-them: ``mask_check`` compares both paths
+segment-anything's own); ``mkl_seconds_per_image`` is the same generator with every float32
+product through ``F.linear`` (MKL) instead of oneDNN (:mod:`gaussdet.utils.onednn`).
+Random masks are large and alike, so box NMS keeps only a few of them: ``mask_check`` compares both paths
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
 and every kept mask matches with IoU >= 0.99. Also times the image encoder alone, and ``masks_update``
@@ -30,6 +31,7 @@ mask's bitmap held until box NMS (``reference``), and the same masks check.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -42,6 +44,7 @@ from benchmarks._common import emit, machine  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
 from gaussdet.masks.sam_decoder import grid_masks  # noqa: E402
 from gaussdet.masks.sam_encoder import set_image  # noqa: E402
+from gaussdet.utils import onednn  # noqa: E402
 from tests.masks.test_sam_post import _masks_update_loop  # noqa: E402
 
 # every mask through the IoU filter (random IoUs are near 0) and masks_update's score
@@ -118,7 +121,8 @@ def time_sam2(size: str, grid: int, img: np.ndarray) -> dict:
                                  reference=ref)(img)[0] for ref in (False, True)}
     check_ok, check_worst = same_masks(check[False], check[True])
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
-            "speedup": round(out["reference"][0] / out["fast"][0], 2), "encoder_s": round(t_enc, 1),
+            "speedup": round(out["reference"][0] / out["fast"][0], 2),
+            "encoder_s": round(t_enc, 1),
             "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 1),
             "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), out["fast"][1])},
             "same_masks": ok and check_ok, "worst_mask_iou": round(min(worst, check_worst), 5),
@@ -143,11 +147,12 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     sam = shaped(sam_model_registry[name](checkpoint=None))
     st = dict(LOWERED, points_per_side=grid)
     out = {}
-    for label, ref in (("fast", False), ("reference", True)):
-        grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
-        seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
-        t = time.perf_counter()
-        layers, _ = seg(img)
+    for label, ref in (("fast", False), ("mkl", False), ("reference", True)):
+        with onednn.disabled() if label == "mkl" else contextlib.nullcontext():
+            grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
+            seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
+            t = time.perf_counter()
+            layers, _ = seg(img)
         out[label] = (time.perf_counter() - t, layers)
     t = time.perf_counter()
     SamPredictor(sam).set_image(img)  # segment-anything's image encoder alone
@@ -166,7 +171,10 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     check = {ref: grid_segmenter(sam, CHECK, CHECK_UPDATE, reference=ref)(img)[0] for ref in (False, True)}
     check_ok, check_worst = same_masks(check[False], check[True])
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
-            "speedup": round(out["reference"][0] / out["fast"][0], 2), "encoder_s": round(t_enc, 1),
+            "speedup": round(out["reference"][0] / out["fast"][0], 2),
+            "mkl_seconds_per_image": round(out["mkl"][0], 1),
+            "mkl_same_masks": same_masks(out["fast"][1], out["mkl"][1])[0],
+            "encoder_s": round(t_enc, 1),
             "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),
             "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), out["fast"][1])},

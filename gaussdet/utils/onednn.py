@@ -10,10 +10,13 @@ autograd) goes through ``F.linear``.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 
 _OK = None
+_OFF = False
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, gelu: bool = False,
@@ -39,9 +42,21 @@ def available() -> bool:
     return _OK
 
 
+@contextmanager
+def disabled():
+    """Every product through ``F.linear`` (MKL) inside the block: ``benchmarks/sam.py`` times both."""
+    global _OFF
+    before, _OFF = _OFF, True
+    try:
+        yield
+    finally:
+        _OFF = before
+
+
 def _applies(x, weight, bias) -> bool:
-    if not available() or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32:
+    if _OFF or not available() or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32:
         return False
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
+    grads = (x.requires_grad, weight.requires_grad, bias is not None and bias.requires_grad)
+    if torch.is_grad_enabled() and any(grads):
         return False
     return x.dim() >= 2 and x.stride(-1) == 1

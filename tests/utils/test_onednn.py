@@ -33,4 +33,8 @@ def test_linear_falls_back_where_onednn_does_not_apply():
     assert x.grad is not None
     assert not onednn._applies(x.detach().double(), w.double(), None)
     assert not onednn._applies(x.detach().T, w[:, :4], None)  # an input strided along K
+    if onednn.available():
+        assert onednn._applies(x.detach(), w, None)
+        with onednn.disabled():
+            assert not onednn._applies(x.detach(), w, None)
     assert torch.allclose(onednn.linear(x.detach().double(), w.double()), F.linear(x.detach().double(), w.double()))
