@@ -36,19 +36,25 @@ class RepairConfig:
     the same label (two merged objects are two solid regions; votes bent by noise are
     scattered);
     min_share (off): a voting Gaussian counts for a part only when its dominant label holds
-    at least this share of its own votes (a Gaussian torn between labels is not evidence)."""
+    at least this share of its own votes (a Gaussian torn between labels is not evidence);
+    max_cross (off: 1): where the largest part and another both hold object labels, the
+    other is kept only when at most this share of its Gaussians' votes go to the largest
+    part's label (an object misread from some views carries both labels on the same
+    Gaussians; two merged objects barely vote for each other). A part against background
+    is never judged by it: that is the split of an object from the table it touches."""
 
     min_fraction: float = 0.2
     min_size: int = 20
     min_share: float = 0.0
     min_coherence: float = 0.6
+    max_cross: float = 1.0
 
     def __post_init__(self):
         if not 0 < self.min_fraction <= 0.5:
             raise ConfigError(f"repair min_fraction must be in (0, 0.5], got {self.min_fraction}")
         if self.min_size < 1:
             raise ConfigError(f"repair min_size must be >= 1, got {self.min_size}")
-        for name in ("min_share", "min_coherence"):
+        for name in ("min_share", "min_coherence", "max_cross"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"repair {name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -103,6 +109,13 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
     if len(kept) <= 1:
         return np.zeros(m, np.int64)
     kept = kept[np.argsort(-counts[kept], kind="stable")]  # the largest part keeps index 0
+    if cfg.max_cross < 1 and kept[0] != 0:  # column 0 is background
+        hc, dc = hv[counted], dom[counted]
+        cross = {int(lab): hc[dc == lab, kept[0]].sum() / max(hc[dc == lab].sum(), 1e-12) for lab in kept[1:]}
+        kept = np.array([lab for i, lab in enumerate(kept) if i == 0 or lab == 0 or cross[int(lab)] <= cfg.max_cross],
+                        np.int64)
+        if len(kept) <= 1:
+            return np.zeros(m, np.int64)
     if cfg.min_coherence > 0:
         coh = _coherence(x[voting][counted], dom[counted])
         kept = np.array([lab for i, lab in enumerate(kept) if i == 0 or coh.get(int(lab), 0.0) >= cfg.min_coherence],

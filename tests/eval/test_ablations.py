@@ -25,3 +25,11 @@ def test_presence_and_refine_variants():
     assert nms.preset == "paper" and nms.vasd.label_nms == 0.7
     with pytest.raises(GaussDetError, match="unknown ablation variant"):
         variant_config(BASE, "presence")
+
+
+def test_repair_guard_variants():
+    base = RunConfig(labels=["a"], queries=["a"])
+    v = variant_config(base, "gaussdet+repair-cross-0.3")
+    assert v.vasd.repair.max_cross == 0.3 and v.vasd.repair.min_coherence == base.vasd.repair.min_coherence
+    assert variant_config(base, "repair-share-0.6").vasd.repair.min_share == 0.6  # the paper setting + repair
+    assert variant_config(base, "repair-share-0.6").vasd.occlusion_aware == base.paper().vasd.occlusion_aware

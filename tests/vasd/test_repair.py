@@ -88,3 +88,28 @@ def test_guards_against_noise_keep_real_merges_and_refuse_scattered_splits():
     assert len(np.unique(split_groups(ids, scattered, x, RepairConfig(min_coherence=0.8)))) == 1
     with pytest.raises(ConfigError):
         RepairConfig(min_share=1.5)
+
+
+def test_cross_guard_keeps_a_misread_object_whole_and_splits_merged_objects():
+    """An object misread from some views: the Gaussians on one side vote mostly for a
+    look-alike, but still carry a large share of the object's own label (the views that
+    read it right); two merged objects barely vote for each other. The object against
+    background (a piece of table) is never judged by the cross share."""
+    stats, det, means, n_a, n_b = _merged_scene()
+    votes = gaussian_votes(stats, det)
+    assert len(np.unique(split_groups(stats.group_ids, votes, means, RepairConfig(max_cross=0.3)))) == 3
+    rng = np.random.default_rng(2)
+    n = 200
+    x = rng.uniform(0, 1, (n, 3))
+    side = x[:, 0] > 0.6  # a solid region: the coherence guard lets it through
+    misread = np.zeros((n, 3))
+    misread[:, 1] = np.where(side, 0.4, 0.8)  # its own label from the views that read it right
+    misread[:, 2] = np.where(side, 0.6, 0.2)
+    ids = np.zeros(n, np.int64)
+    assert len(np.unique(split_groups(ids, misread, x))) == 2
+    assert len(np.unique(split_groups(ids, misread, x, RepairConfig(max_cross=0.3)))) == 1
+    table = misread.copy()
+    table[side] = [0.6, 0.4, 0.0]  # background-dominant side, votes for the object too
+    assert len(np.unique(split_groups(ids, table, x, RepairConfig(max_cross=0.3)))) == 2
+    with pytest.raises(ConfigError):
+        RepairConfig(max_cross=1.5)
