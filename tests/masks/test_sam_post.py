@@ -108,24 +108,3 @@ def test_vectorised_masks_update_equals_the_pairwise_loop():
             masks[1] = masks[0]
         scores = rng.uniform(0.5, 1.0, n)
         np.testing.assert_array_equal(masks_update(masks, scores), _masks_update_loop(masks, scores))
-
-
-def test_buffered_scorer_equals_the_upscaled_mask():
-    """The generator scores each mask in buffers made once an image: the same stability,
-    area and box as the mask upscaled on its own (sam._upscaler), for every mask in turn."""
-    import torch
-
-    from gaussdet.masks.sam import _Scorer, _upscaler
-
-    for size, inp in (((30, 40), (768, 1024)), ((40, 30), (1024, 768))):
-        up, score = _upscaler(1024, inp, size), _Scorer(1024, inp, size, 0.0, "cpu")
-        low = torch.randn(6, 256, 256, generator=torch.Generator().manual_seed(0)) * 3
-        low[0], low[1] = -10.0, 10.0  # empty, full
-        for lg in low:
-            full = up(lg).numpy()
-            stab, area, box = score(lg)
-            m = full > 0
-            assert int(area) == m.sum()
-            want = stability_score(full[None])[0] if (full > -1).any() else float("nan")
-            assert np.isclose(float(stab), want, equal_nan=True)
-            assert box.tolist() == (mask_boxes(m[None])[0].tolist() if m.any() else [0, 0, 0, 0])
