@@ -217,10 +217,14 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
         # low-resolution logits of a mask that passes are kept (a quarter of a megabyte,
         # against 2.9 MB of full-resolution floats), upscaled again if it survives box NMS.
         up = _upscaler(sam.image_encoder.img_size, pred.input_size, (h, w))
-        score = _Scorer(sam.image_encoder.img_size, pred.input_size, (h, w), thr, dev)
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
         for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
-            stab, area, box = (torch.stack(x).cpu().numpy() for x in zip(*(score(lg) for lg in low)))
+            stats = []
+            for lg in low:
+                full = up(lg)
+                m = full > thr
+                stats.append((calculate_stability_score(full, thr, 1.0), m.sum(), batched_mask_to_box(m)))
+            stab, area, box = (torch.stack(x).cpu().numpy() for x in zip(*stats))
             index, iou = index.cpu().numpy(), iou.cpu().numpy()
             ok = first_filters(None, iou, stab, st, area=area)
             for j in np.nonzero(ok)[0]:  # index = prompt * 3 + level
@@ -249,42 +253,6 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
             return dedupe_levels(kept, boxes, st, update), (h, w)
 
     return segment
-
-
-class _Scorer:
-    """A mask's stability score (``calculate_stability_score``, offset 1), area and box
-    (``batched_mask_to_box``) from its low-res logits [256, 256], upscaled as
-    :func:`_upscaler` does, into buffers made once an image: fresh full-resolution tensors
-    for each of 3,072 masks cost more in page faults than the passes over them."""
-
-    def __init__(self, img_size: int, input_size: tuple[int, int], original_size: tuple[int, int], threshold: float,
-                 device):
-        self.f = img_size // 256
-        self.ih, self.iw = input_size
-        self.size = original_size
-        self.r, self.c = min(256, -(-self.ih // self.f) + 1), min(256, -(-self.iw // self.f) + 1)
-        self.mid = torch.empty(1, 1, self.r * self.f, self.c * self.f, device=device)
-        self.full = torch.empty(1, 1, *original_size, device=device)
-        self.above = torch.empty(original_size, dtype=torch.bool, device=device)
-        self.thr = threshold
-
-    def __call__(self, low: torch.Tensor):
-        """-> (stability, area, box [4] as x0, y0, x1, y1 inclusive; zeros when empty), 0-d / 1-d tensors."""
-        up = torch._C._nn.upsample_bilinear2d
-        up(low[None, None, : self.r, : self.c], self.mid.shape[2:], False, None, None, out=self.mid)
-        up(self.mid[..., : self.ih, : self.iw], self.size, False, None, None, out=self.full)
-        full, above = self.full[0, 0], self.above
-        counts = []
-        for t in (self.thr + 1.0, self.thr - 1.0, self.thr):
-            torch.gt(full, t, out=above)
-            counts.append(above.sum(dtype=torch.int32))
-        inter, union, area = counts
-        rows, cols = above.any(1).nonzero(), above.any(0).nonzero()
-        if len(rows) == 0:
-            box = torch.zeros(4, dtype=torch.int64, device=low.device)
-        else:
-            box = torch.stack([cols[0, 0], rows[0, 0], cols[-1, 0], rows[-1, 0]])
-        return inter / union, area, box
 
 
 def _upscaler(img_size: int, input_size: tuple[int, int], original_size: tuple[int, int]):
