@@ -22,8 +22,9 @@ Each beyond-the-paper choice removed from a run that has it: ``no-votes``, ``no-
 ``no-transfer`` (view-dependent votes from the near views as they are, not carried by rank;
 ``transfer`` turns it on, as the defaults have it off); ``presence-<t>``: "not here" below a
 dominant share of t instead of the default's; ``repair-<guard>-<value>`` (``share``, ``cross``,
-``coherence``, ``fraction``): group repair with that guard of :class:`RepairConfig` set. ``a+b``: both, in turn (``gaussdet+prior-gate``:
-the defaults with the referring prior, which they leave off).
+``coherence``, ``fraction``): group repair with that guard of :class:`RepairConfig` set.
+``a+b``: both, in turn (``gaussdet+prior-gate``: the defaults with the referring prior,
+which they leave off).
 
 Every variant is a :class:`RunConfig` derived from the base run's (:func:`variant_config`)
 and answered by a :class:`Pipeline` on the same OUT, so shared stages are reused.

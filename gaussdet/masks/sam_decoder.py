@@ -30,7 +30,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from gaussdet.utils.onednn import linear
+from gaussdet.utils.onednn import exact_gelu, linear
 
 
 @torch.no_grad()
@@ -189,25 +189,19 @@ def _upscale(up, keys, rows, hyper):
     w1 = conv1.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a, b, 64), 256]
     w2 = conv2.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a', b', 32), 64]
     b1, b2 = conv1.bias.repeat(4), conv2.bias.repeat(4)
-    fused = _exact_gelu(act2)
     out = keys.new_empty(b, 3, n * 16)
     for i, r in enumerate(rows.tolist()):
         x = linear(keys[r], w1, b1).view(n, 4, -1)
         x = _gelu_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d: channels
-        x = linear(x.view(-1, x.shape[-1]), w2, b2, gelu=fused)  # [(pixel, a, b), (a', b', 32)]
-        x = x if fused else act2(x)
+        x = linear(x.view(-1, x.shape[-1]), w2, b2, act=act2)  # [(pixel, a, b), (a', b', 32)]
         out[i] = linear(hyper[i], x.view(n * 16, -1))  # [3, (pixel, a, b, a', b')]
     lg = out.view(b, 3, side, side, 2, 2, 2, 2)  # (mask, i, j, a, b, a', b')
     return lg.permute(0, 1, 2, 4, 6, 3, 5, 7).reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
 
 
-def _exact_gelu(act) -> bool:
-    return isinstance(act, torch.nn.GELU) and act.approximate == "none"
-
-
 def _gelu_(act, x):
     """``act(x)`` in place for the exact GELU SAM uses (any other activation: ``act(x)``)."""
-    if _exact_gelu(act):
+    if exact_gelu(act):
         return torch.ops.aten.gelu_(x)
     return act(x)
 

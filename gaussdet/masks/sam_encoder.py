@@ -35,7 +35,7 @@ def image_embedding(encoder, x: torch.Tensor) -> torch.Tensor:
     x = encoder.patch_embed(x)
     if encoder.pos_embed is not None:
         x = x + encoder.pos_embed
-    buffers = {}  # the global blocks' relative-position masks, 805 MB each for ViT-B: one buffer
+    buffers = {}  # the relative-position masks by shape (a global block's: 805 MB for ViT-B), one each
     for blk in encoder.blocks:
         shortcut = x
         x = blk.norm1(x)
@@ -64,7 +64,7 @@ def set_image(predictor, image: np.ndarray) -> None:
     predictor.is_image_set = True
 
 
-def _attention(attn, x: torch.Tensor, buffers: dict | None = None) -> torch.Tensor:
+def _attention(attn, x: torch.Tensor, buffers: dict) -> torch.Tensor:
     """segment-anything's ``Attention.forward``: x [B, H, W, C] -> [B, H, W, C]. buffers:
     reused for the masks by shape (fresh memory of that size costs page faults on a CPU)."""
     from segment_anything.modeling.image_encoder import get_rel_pos
@@ -81,11 +81,9 @@ def _attention(attn, x: torch.Tensor, buffers: dict | None = None) -> torch.Tens
         # written in order: the einsums' outputs are not contiguous, and a broadcast sum keeps
         # their layout, so reshaping it would copy the whole mask once more
         shape = (b * n, h, w, h, w)
-        mask = buffers.get(shape) if buffers is not None else None
+        mask = buffers.get(shape)
         if mask is None:
-            mask = q.new_empty(shape)
-            if buffers is not None:
-                buffers[shape] = mask
+            mask = buffers[shape] = q.new_empty(shape)
         torch.add(rel_h[..., :, None], rel_w[..., None, :], out=mask)
         mask = mask.view(b, n, h * w, h * w)  # [B, n, (qh, qw), (kh, kw)]
     out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=attn.scale)
@@ -94,6 +92,4 @@ def _attention(attn, x: torch.Tensor, buffers: dict | None = None) -> torch.Tens
 
 def _mlp(mlp, x: torch.Tensor) -> torch.Tensor:
     """segment-anything's ``MLPBlock``: lin2(act(lin1(x))), the exact GELU fused into lin1."""
-    if isinstance(mlp.act, torch.nn.GELU) and mlp.act.approximate == "none":
-        return linear(linear(x, mlp.lin1.weight, mlp.lin1.bias, gelu=True), mlp.lin2.weight, mlp.lin2.bias)
-    return linear(mlp.act(linear(x, mlp.lin1.weight, mlp.lin1.bias)), mlp.lin2.weight, mlp.lin2.bias)
+    return linear(linear(x, mlp.lin1.weight, mlp.lin1.bias, act=mlp.act), mlp.lin2.weight, mlp.lin2.bias)

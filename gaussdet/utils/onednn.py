@@ -19,19 +19,26 @@ _OK = None
 _OFF = False
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, gelu: bool = False,
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, act=None,
            onednn: bool | None = None) -> torch.Tensor:
-    """``F.linear(x, weight, bias)``, then the exact (erf) GELU when ``gelu``.
+    """``act(F.linear(x, weight, bias))`` (act: an activation module or None), the exact
+    GELU fused into oneDNN's product.
 
     x: [..., K]; weight: [N, K] (any strides); bias: [N] or None. Returns [..., N].
     onednn: force the path (None: oneDNN where it applies, see :func:`available`).
     """
     use = _applies(x, weight, bias) if onednn is None else onednn
+    fuse = use and act is not None and exact_gelu(act)
     if use:
-        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu" if gelu else "none", [],
-                                                  "none" if gelu else "")
-    y = F.linear(x, weight, bias)
-    return F.gelu(y) if gelu else y
+        y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu" if fuse else "none", [], "none" if fuse else "")
+    else:
+        y = F.linear(x, weight, bias)
+    return y if act is None or fuse else act(y)
+
+
+def exact_gelu(act) -> bool:
+    """``act`` is the erf GELU (``nn.GELU()``, SAM's activation)."""
+    return isinstance(act, torch.nn.GELU) and act.approximate == "none"
 
 
 def available() -> bool:

@@ -16,7 +16,7 @@ def test_onednn_linear_equals_f_linear(gelu):
     b = torch.randn(96, generator=g)
     want = F.linear(x.double(), w.double(), b.double())
     want = F.gelu(want) if gelu else want
-    got = onednn.linear(x, w, b, gelu=gelu, onednn=True)
+    got = onednn.linear(x, w, b, act=torch.nn.GELU() if gelu else None, onednn=True)
     assert got.shape == (3, 50, 96) and got.dtype == torch.float32
     assert (got.double() - want).abs().max() < 1e-5 * want.abs().max()
     # a transposed weight (the decoder passes image tokens this way) and no bias
