@@ -12,7 +12,10 @@ image is one of a scene's many (the first call of a process also builds oneDNN's
 and faults in its memory). ``kept_masks`` says how many survived, ``decoder_s`` times the
 decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
 segment-anything's own); ``mkl_seconds_per_image`` is the same generator with every float32
-product through ``F.linear`` (MKL) instead of oneDNN (:mod:`gaussdet.utils.onednn`).
+product through ``F.linear`` (MKL) instead of oneDNN (:mod:`gaussdet.utils.onednn`);
+``torch_upscale_seconds_per_image`` the same generator with every mask upscaled through
+torch to be scored (``sam.CPU_KERNELS = False``, the path of other devices) instead of
+counted by the compiled kernels of :mod:`gaussdet.masks._upscale_kernels`.
 Random masks are large and alike, so box NMS keeps only a few of them: ``mask_check`` compares both paths
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
@@ -35,12 +38,14 @@ import contextlib
 import sys
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
+from gaussdet.masks import sam as sam_source  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
 from gaussdet.masks.sam_decoder import grid_masks  # noqa: E402
 from gaussdet.masks.sam_encoder import set_image  # noqa: E402
@@ -147,8 +152,10 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     sam = shaped(sam_model_registry[name](checkpoint=None))
     st = dict(LOWERED, points_per_side=grid)
     out = {}
-    for label, ref in (("fast", False), ("mkl", False), ("reference", True)):
-        with onednn.disabled() if label == "mkl" else contextlib.nullcontext():
+    for label, ref in (("fast", False), ("mkl", False), ("torch_upscale", False), ("reference", True)):
+        with onednn.disabled() if label == "mkl" else \
+                mock.patch.object(sam_source, "CPU_KERNELS", False) if label == "torch_upscale" else \
+                contextlib.nullcontext():
             grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
             seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
             t = time.perf_counter()
@@ -174,6 +181,8 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
             "speedup": round(out["reference"][0] / out["fast"][0], 2),
             "mkl_seconds_per_image": round(out["mkl"][0], 1),
             "mkl_same_masks": same_masks(out["fast"][1], out["mkl"][1])[0],
+            "torch_upscale_seconds_per_image": round(out["torch_upscale"][0], 1),
+            "torch_upscale_same_masks": same_masks(out["fast"][1], out["torch_upscale"][1])[0],
             "encoder_s": round(t_enc, 1),
             "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),

@@ -14,9 +14,11 @@ there). Images taller than 1080 px are downscaled to 1080 p first, as LangSplat 
 The image is embedded by :mod:`gaussdet.masks.sam_encoder` (segment-anything's ViT with
 its attention fused), the grid decoded by :mod:`gaussdet.masks.sam_decoder` (the same
 arithmetic as segment-anything's ``MaskDecoder``, reordered: 3-4x less work on a CPU);
-masks failing the predicted-IoU filter are never upscaled, and the others are upscaled
-and scored one at a time, keeping only the low-resolution logits of those that pass
-until box NMS has chosen (a full-resolution bitmap is made for the survivors alone).
+masks failing the predicted-IoU filter are never upscaled; the others are scored at the
+image's size (stability, area, box) without being upscaled, by the compiled kernels of
+:mod:`gaussdet.masks._upscale_kernels` on a CPU (one at a time through torch elsewhere),
+keeping only the low-resolution logits of those that pass until box NMS has chosen (a
+full-resolution bitmap is made for the survivors alone).
 ``reference=True`` runs the same generator through ``SamPredictor.set_image`` and
 ``predict_torch``; both keep the same masks.
 
@@ -35,6 +37,7 @@ from PIL import Image
 
 from gaussdet.boxes import nms
 from gaussdet.errors import GaussDetError
+from gaussdet.masks import _upscale_kernels
 from gaussdet.masks.langsplat import write_mask_files
 from gaussdet.masks.sam_decoder import grid_masks
 from gaussdet.masks.sam_encoder import set_image
@@ -43,6 +46,9 @@ from gaussdet.utils.torch_pair import pair_problem
 SETTINGS = dict(points_per_side=32, pred_iou_thresh=0.7, box_nms_thresh=0.7, stability_score_thresh=0.85,
                 min_mask_region_area=100)
 UPDATE = dict(iou_thr=0.8, score_thr=0.7, inner_thr=0.5)
+# False: on a CPU too, every mask is upscaled through torch to be scored (the path other
+# devices take; benchmarks/sam.py times both in one run)
+CPU_KERNELS = True
 
 
 def stability_score(logits: np.ndarray, threshold: float = 0.0, offset: float = 1.0) -> np.ndarray:
@@ -213,18 +219,16 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
         return [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
 
     def fast_levels(coords, h, w):
-        # One mask at a time at full resolution: its logits stay in cache, and only the
-        # low-resolution logits of a mask that passes are kept (a quarter of a megabyte,
-        # against 2.9 MB of full-resolution floats), upscaled again if it survives box NMS.
-        up = _upscaler(sam.image_encoder.img_size, pred.input_size, (h, w))
+        # Only the low-resolution logits of a mask that passes are kept (a quarter of a
+        # megabyte, against 2.9 MB of full-resolution floats); its full-resolution bitmap is
+        # made again if it survives box NMS. On a CPU a mask is counted at full resolution
+        # without being upscaled (gaussdet.masks._upscale_kernels); elsewhere it is upscaled
+        # one at a time, its logits staying in cache.
+        score, bitmaps = _full_resolution(sam.image_encoder.img_size, sam.prompt_encoder.mask_input_size,
+                                          pred.input_size, (h, w), thr, dev)
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
         for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
-            stats = []
-            for lg in low:
-                full = up(lg)
-                m = full > thr
-                stats.append((calculate_stability_score(full, thr, 1.0), m.sum(), batched_mask_to_box(m)))
-            stab, area, box = (torch.stack(x).cpu().numpy() for x in zip(*stats))
+            stab, area, box = score(low)
             index, iou = index.cpu().numpy(), iou.cpu().numpy()
             ok = first_filters(None, iou, stab, st, area=area)
             for j in np.nonzero(ok)[0]:  # index = prompt * 3 + level
@@ -233,8 +237,7 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
 
         def take(lows):
             def masks(keep):
-                return np.stack([(up(lows[i]) > thr).cpu().numpy() for i in keep]) if len(keep) else \
-                    np.zeros((0, h, w), bool)
+                return bitmaps([lows[i] for i in keep]) if len(keep) else np.zeros((0, h, w), bool)
             return masks
 
         return [(take(lows), np.asarray(iou, np.float32), np.asarray(stab, np.float32),
@@ -253,6 +256,49 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
             return dedupe_levels(kept, boxes, st, update), (h, w)
 
     return segment
+
+
+def _full_resolution(img_size: int, low_size: tuple[int, int], input_size: tuple[int, int],
+                     original_size: tuple[int, int], thr: float, device):
+    """What the generator needs of a mask at the image's size, from its low-res logits.
+
+    low_size: the decoder's low-res mask size (``prompt_encoder.mask_input_size``, 256x256).
+    Returns ``score(low [M, 256, 256]) -> (stability [M], area [M], box [M, 4] xyxy)``
+    and ``bitmaps(list of [256, 256]) -> [m, H, W] bool``, both as numpy arrays, with
+    ``Sam.postprocess_masks``'s upscaling and SAM's ``calculate_stability_score`` (offset
+    1.0) and ``batched_mask_to_box`` conventions. On a CPU the compiled kernels count
+    without upscaling; on another device every mask is upscaled by :func:`_upscaler`."""
+    from segment_anything.utils.amg import batched_mask_to_box, calculate_stability_score
+
+    if torch.device(device).type == "cpu" and CPU_KERNELS:
+        k = _upscale_kernels
+        taps = [k.composite_taps(n, img_size, crop, out) for n, crop, out in zip(low_size, input_size, original_size)]
+
+        def score(low):
+            counts, boxes = k.mask_stats(np.ascontiguousarray(low.numpy(), np.float32), *taps, thr)
+            # calculate_stability_score: intersections / unions, in float32
+            stab = (torch.from_numpy(counts[:, 0]).float() / torch.from_numpy(counts[:, 1]).float()).numpy()
+            return stab, counts[:, 2], boxes
+
+        def bitmaps(lows):
+            return k.mask_bitmaps(np.ascontiguousarray(torch.stack(lows).numpy(), np.float32), *taps, thr)
+
+        return score, bitmaps
+
+    up = _upscaler(img_size, input_size, original_size)
+
+    def score(low):
+        stats = []
+        for lg in low:
+            full = up(lg)
+            m = full > thr
+            stats.append((calculate_stability_score(full, thr, 1.0), m.sum(), batched_mask_to_box(m)))
+        return tuple(torch.stack(x).cpu().numpy() for x in zip(*stats))
+
+    def bitmaps(lows):
+        return np.stack([(up(x) > thr).cpu().numpy() for x in lows])
+
+    return score, bitmaps
 
 
 def _upscaler(img_size: int, input_size: tuple[int, int], original_size: tuple[int, int]):
