@@ -23,8 +23,9 @@ import torch
 from PIL import Image
 
 from gaussdet.errors import GaussDetError
+from gaussdet.masks._upscale_kernels import composite_taps, mask_bitmaps, mask_stats
 from gaussdet.masks.langsplat import write_mask_files
-from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, mask_boxes, stability_score
+from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, stability_score
 from gaussdet.utils.hf import hf_model
 
 DEFAULT_MODEL = "facebook/sam2.1-hiera-large"
@@ -102,35 +103,31 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
         return [tuple(np.concatenate(p) if p else e for p, e in zip(lv, empty)) for lv in kept]
 
     def fast_levels(img, h, w):
-        # A batch's masks whose predicted IoU passes are upscaled together (one interpolation,
-        # as the processor does), scored, and only the low-resolution logits and box of one that
-        # passes are kept (a quarter of a megabyte, against 0.7 MB of bitmap at 986x728):
-        # upscaled again if it survives box NMS.
-        def up(lg):  # post_process_masks: 256x256 straight to the image's size, [n, 256, 256] -> [n, h, w]
-            return torch.nn.functional.interpolate(lg[:, None], (h, w), mode="bilinear", align_corners=False)[:, 0]
-
+        # A batch's masks whose predicted IoU passes are counted at the image's size without
+        # being upscaled (post_process_masks: 256x256 straight to the image's size, one
+        # bilinear pass; gaussdet.masks._upscale_kernels), and only the low-resolution logits
+        # and box of one that passes are kept (a quarter of a megabyte, against 0.7 MB of bitmap
+        # at 986x728): its bitmap is made if it survives box NMS.
+        taps = None
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
         for low, iou, _ in decoded(img, h, w):
             rows, levels = np.nonzero(iou >= st["pred_iou_thresh"])  # grid order within each level
             if not len(rows):
                 continue
-            lows = low[torch.as_tensor(rows), torch.as_tensor(levels)]
-            full = up(lows).numpy()
-            masks, stab = full > 0.0, stability_score(full, 0.0, 1.0)
-            ok = first_filters(masks, iou[rows, levels], stab, st)
-            if not ok.any():
-                continue
-            boxes = mask_boxes(masks[ok])
-            del full, masks
-            for j, box in zip(np.nonzero(ok)[0], boxes):
-                for part, x in zip(kept[levels[j]], (lows[j].clone(), iou[rows[j], levels[j]], stab[j], box)):
+            if taps is None:  # one bilinear pass: the first of composite_taps is the identity
+                taps = [composite_taps(n, n, n, out) for n, out in zip(low.shape[-2:], (h, w))]
+            lows = np.ascontiguousarray(low[torch.as_tensor(rows), torch.as_tensor(levels)].numpy(), np.float32)
+            counts, boxes = mask_stats(lows, *taps, 0.0)
+            stab = counts[:, 0] / np.maximum(counts[:, 1], 1)  # stability_score's rule
+            ok = first_filters(None, iou[rows, levels], stab, st, area=counts[:, 2])
+            for j in np.nonzero(ok)[0]:
+                for part, x in zip(kept[levels[j]], (lows[j].copy(), iou[rows[j], levels[j]], stab[j], boxes[j])):
                     part.append(x)
 
         def take(lows):
-            def masks(keep):  # 16 at a time, as they were decoded
-                parts = [(up(torch.stack([lows[i] for i in keep[c : c + batch]])) > 0.0).numpy()
-                         for c in range(0, len(keep), batch)]
-                return np.concatenate(parts) if parts else np.zeros((0, h, w), bool)
+            def masks(keep):
+                return mask_bitmaps(np.stack([lows[i] for i in keep]), *taps, 0.0) if len(keep) else \
+                    np.zeros((0, h, w), bool)
             return masks
 
         return [(take(lows), np.asarray(iou, np.float32), np.asarray(stab, np.float64),

@@ -88,7 +88,7 @@ def test_sam2_generator_keeps_what_the_model_predicts_at_each_grid_point():
 
 @pytest.mark.parametrize("nms", [0.99, 1.0])
 def test_sam2_generator_holds_low_resolution_masks_and_keeps_the_same_masks(nms):
-    """The generator upscales a mask only when its predicted IoU passes and holds only its
+    """The generator scores a mask only when its predicted IoU passes and holds only its
     low-resolution logits until box NMS: the same layers, bit for bit, as the processor's
     batch upscaling with every bitmap held (``reference``), with a stability filter that
     drops most masks and, at 0.99, box NMS that drops most of the rest."""

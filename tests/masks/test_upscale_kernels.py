@@ -65,3 +65,16 @@ def test_composite_taps_are_the_two_passes():
         ours[np.arange(986), fx + k] += wx[:, k]
     np.testing.assert_allclose(ours, dense.numpy(), atol=1e-6)
     assert (fx + 2 < 256).all()
+
+
+def test_one_bilinear_pass():
+    """SAM 2's post_process_masks (256x256 straight to the image's size): the first pass of
+    composite_taps(n, n, n, out) is the identity."""
+    low = torch.randn(3, 256, 256, generator=torch.Generator().manual_seed(2)) * 20
+    full = F.interpolate(low[:, None], (728, 986), mode="bilinear", align_corners=False)[:, 0].numpy()
+    taps = [composite_taps(256, 256, 256, o) for o in (728, 986)]
+    counts, boxes = mask_stats(low.numpy(), *taps, thr=0.0)
+    want = np.stack([(full > 1).sum((1, 2)), (full > -1).sum((1, 2)), (full > 0).sum((1, 2))], 1)
+    assert np.abs(counts - want).max() <= 2
+    np.testing.assert_array_equal(boxes, mask_boxes(full > 0))
+    assert (mask_bitmaps(low.numpy(), *taps, thr=0.0) != (full > 0)).sum() <= 2
