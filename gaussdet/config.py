@@ -274,7 +274,8 @@ class RunConfig:
             d = {k: v for k, v in d.items() if k != REPORT_KEY}
             rep = d.get("vasd", {}).get("repair") if isinstance(d.get("vasd"), dict) else None
             if isinstance(rep, dict):  # written before repair's guards: keep what it ran (no guard)
-                d["vasd"]["repair"] = {"min_share": 0.0, "min_coherence": 0.0, "max_cross": 1.0, **rep}
+                d["vasd"]["repair"] = {"min_share": 0.0, "min_coherence": 0.0, "max_cross": 1.0, "max_misread": 1.0,
+                                         **rep}
             if isinstance(d.get("vasd"), dict):  # written before label maps painted masks: keep what it ran
                 d["vasd"] = {"label_maps": "boxes", **d["vasd"]}
             grp = d.get("grouping")

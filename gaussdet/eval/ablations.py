@@ -21,7 +21,7 @@ Each beyond-the-paper choice removed from a run that has it: ``no-votes``, ``no-
 ``no-repair``, ``no-prior``, ``no-views``, ``no-label-masks`` (boxes), ``no-count-objects``,
 ``no-transfer`` (view-dependent votes from the near views as they are, not carried by rank;
 ``transfer`` turns it on, as the defaults have it off); ``presence-<t>``: "not here" below a
-dominant share of t instead of the default's; ``repair-<guard>-<value>`` (``share``, ``cross``,
+dominant share of t instead of the default's; ``repair-<guard>-<value>`` (``share``, ``cross``, ``misread``,
 ``coherence``, ``fraction``): group repair with that guard of :class:`RepairConfig` set.
 ``a+b``: both, in turn (``gaussdet+prior-gate``: the defaults with the referring prior,
 which they leave off).
@@ -108,7 +108,8 @@ def _one(cfg: RunConfig, name: str, kmeans_k: int, compose: bool) -> RunConfig:
         return replace(cfg, vasd=replace(v, occlusion_aware=False))
     if name.startswith("repair-"):  # repair-cross-0.3: repair with one guard's value
         key, _, val = name[7:].rpartition("-")
-        fields = {"share": "min_share", "cross": "max_cross", "coherence": "min_coherence", "fraction": "min_fraction"}
+        fields = {"share": "min_share", "cross": "max_cross", "coherence": "min_coherence", "fraction": "min_fraction",
+                  "misread": "max_misread"}
         if key in fields:
             rc = replace(v.repair or RepairConfig(), **{fields[key]: float(val)})
             return replace(cfg, vasd=replace(v, repair=rc))

@@ -24,7 +24,7 @@ from gaussdet.sources import build_detector, build_refiner, detect, write_masks
 from gaussdet.store import array_digest, digest, features_key
 from gaussdet.utils.atomic import write_text
 from gaussdet.vasd.bbox import MATCH_IOU, rendered_boxes
-from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups
+from gaussdet.vasd.repair import gaussian_votes, repaired_stats, split_groups, view_labels
 from gaussdet.vasd.stats import ViewStats, compute_levels_view_stats
 from gaussdet.vasd.vasd import VASD, bbox_baseline, vasd_from_stats
 
@@ -215,8 +215,9 @@ class Stages:
         for lv, vs in stats.items():
             # the parts keep each view's valid Gaussians and significance, so these votes are
             # the repaired stats' too: kept for the view transfer's category centres
-            self._label_votes[lv] = votes = gaussian_votes(vs, det, self.config.vasd.masks, self.config.vasd.label_nms)
-            out[lv] = repaired_stats(vs, split_groups(vs.group_ids, votes, means, rc))
+            labels = view_labels(vs, det, self.config.vasd.masks, self.config.vasd.label_nms)
+            self._label_votes[lv] = votes = gaussian_votes(vs, det, labels=labels)
+            out[lv] = repaired_stats(vs, split_groups(vs.group_ids, votes, means, rc, (vs.gid, labels, vs.sig)))
             if out[lv].num_groups != vs.num_groups:  # said when it split something
                 self.msg.info(f"group repair (level {lv}): {vs.num_groups} -> {out[lv].num_groups} groups")
         return out

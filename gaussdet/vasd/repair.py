@@ -41,44 +41,71 @@ class RepairConfig:
     other is kept only when at most this share of its Gaussians' votes go to the largest
     part's label (an object misread from some views carries both labels on the same
     Gaussians; two merged objects barely vote for each other). A part against background
-    is never judged by it: that is the split of an object from the table it touches."""
+    is never judged by it: that is the split of an object from the table it touches;
+    max_misread (off: 1): every part beside the largest judged view by view: of the views in
+    which most of its Gaussians vote its label, the share in which most of the largest part's
+    Gaussians vote that label too. A detector that misreads or misses an object from some
+    viewpoints does so for all of it there (a share near 1: the part is the object seen from
+    those viewpoints, background included, a miss); two merged objects, or an object and the
+    table it stands on, get a label each in the same view (near 0). The part is kept only
+    when the share is at most this."""
 
     min_fraction: float = 0.2
     min_size: int = 20
     min_share: float = 0.0
     min_coherence: float = 0.6
     max_cross: float = 1.0
+    max_misread: float = 1.0
 
     def __post_init__(self):
         if not 0 < self.min_fraction <= 0.5:
             raise ConfigError(f"repair min_fraction must be in (0, 0.5], got {self.min_fraction}")
         if self.min_size < 1:
             raise ConfigError(f"repair min_size must be >= 1, got {self.min_size}")
-        for name in ("min_share", "min_coherence", "max_cross"):
+        for name in ("min_share", "min_coherence", "max_cross", "max_misread"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"repair {name} must be in [0, 1], got {getattr(self, name)}")
 
 
-def gaussian_votes(stats, det: Detections, masks: bool = False, nms_iou: float | None = None) -> np.ndarray:
-    """[N, 1 + C] per Gaussian: significance-weighted label-map votes summed over the
-    views in which it is valid (column 0 = background); masks and nms_iou as in ``sample_votes``."""
-    C1 = len(det.prompts) + 1
-    n = len(stats.group_ids)
-    out = np.zeros(n * C1, np.float64)
+def view_labels(stats, det: Detections, masks: bool = False, nms_iou: float | None = None) -> list[np.ndarray]:
+    """Per view v: [len(stats.gid[v])] int64, the label under each valid Gaussian's centre
+    (0 = background, c + 1 = prompt c); masks and nms_iou as in ``sample_votes``."""
+    out = []
     for v, name in enumerate(stats.view_names):
         w, h = stats.sizes[v]
-        lab = build_label_map(det.images[name], w, h, masks, nms_iou)[stats.py[v], stats.px[v]] + 1
+        out.append(build_label_map(det.images[name], w, h, masks, nms_iou)[stats.py[v], stats.px[v]].astype(np.int64)
+                   + 1)
+    return out
+
+
+def gaussian_votes(stats, det: Detections, masks: bool = False, nms_iou: float | None = None,
+                   labels: list[np.ndarray] | None = None) -> np.ndarray:
+    """[N, 1 + C] per Gaussian: significance-weighted label-map votes summed over the
+    views in which it is valid (column 0 = background); masks and nms_iou as in
+    ``sample_votes``; labels: :func:`view_labels`, when already at hand."""
+    C1 = len(det.prompts) + 1
+    n = len(stats.group_ids)
+    labels = view_labels(stats, det, masks, nms_iou) if labels is None else labels
+    out = np.zeros(n * C1, np.float64)
+    for v, lab in enumerate(labels):
         out += np.bincount(stats.gid[v].astype(np.int64) * C1 + lab, weights=stats.sig[v], minlength=n * C1)
     return out.reshape(n, C1)
 
 
 def split_groups(group_ids: np.ndarray, votes: np.ndarray, means: np.ndarray,
-                 cfg: RepairConfig = RepairConfig()) -> np.ndarray:
+                 cfg: RepairConfig = RepairConfig(), views: tuple | None = None) -> np.ndarray:
     """[N] new group ids (-1 kept): every group split into its well-supported dominant
-    labels. Args: group_ids [N]; votes [N, 1 + C] (:func:`gaussian_votes`); means [N, 3]."""
+    labels. Args: group_ids [N]; votes [N, 1 + C] (:func:`gaussian_votes`); means [N, 3];
+    views: (gid, labels, sig), per view the valid Gaussians, :func:`view_labels` and their
+    significance (``ViewStats.gid``, ``.sig``), needed by the misread guard."""
     ids = np.asarray(group_ids)
     out = np.full(len(ids), -1, np.int64)
     G = int(ids.max()) + 1 if (ids >= 0).any() else 0
+    misread = None
+    if cfg.max_misread < 1:
+        if views is None:
+            raise ConfigError("the repair's misread guard needs each view's labels (split_groups(views=...))")
+        misread = misread_share(ids, votes, *views)
     order = np.argsort(ids, kind="stable")
     bounds = np.searchsorted(ids[order], np.arange(G + 1))
     nxt = 0
@@ -86,14 +113,15 @@ def split_groups(group_ids: np.ndarray, votes: np.ndarray, means: np.ndarray,
         members = order[bounds[g] : bounds[g + 1]]
         if len(members) == 0:
             continue
-        part = _parts(votes[members], means[members], cfg)
+        part = _parts(votes[members], means[members], cfg, None if misread is None else misread[g])
         out[members] = nxt + part
         nxt += int(part.max()) + 1
     return out
 
 
-def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
-    """[M] part index (0..P-1) of one group's members."""
+def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig, misread: np.ndarray | None = None) -> np.ndarray:
+    """[M] part index (0..P-1) of one group's members; misread [1 + C]: the group's row of
+    :func:`misread_share` (the misread guard on)."""
     m = len(h)
     voting = h.sum(1) > 0
     nv = int(voting.sum())
@@ -116,6 +144,10 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
                         np.int64)
         if len(kept) <= 1:
             return np.zeros(m, np.int64)
+    if misread is not None:  # every pair, background included (an object part missed from the views that see it)
+        kept = np.array([lab for i, lab in enumerate(kept) if i == 0 or misread[lab] <= cfg.max_misread], np.int64)
+        if len(kept) <= 1:
+            return np.zeros(m, np.int64)
     if cfg.min_coherence > 0:
         coh = _coherence(x[voting][counted], dom[counted])
         kept = np.array([lab for i, lab in enumerate(kept) if i == 0 or coh.get(int(lab), 0.0) >= cfg.min_coherence],
@@ -130,6 +162,37 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig) -> np.ndarray:
         _, nn = cKDTree(x[decided]).query(x[~decided])
         part[~decided] = part[decided][nn]
     return part
+
+
+def misread_share(group_ids: np.ndarray, votes: np.ndarray, gid: list, labels: list, sig: list) -> np.ndarray:
+    """[G, 1 + C] per group and label b: of the views in which most of the group's
+    Gaussians whose dominant label is b vote b, the share in which most of the Gaussians of
+    the group's largest part vote b too (0 where b is never held in a view).
+
+    A Gaussian's part is its dominant label (the argmax of its summed votes); the largest
+    part's label is the group's most common one. Majorities are significance-weighted."""
+    ids = np.asarray(group_ids)
+    G = int(ids.max()) + 1 if (ids >= 0).any() else 0
+    C1 = votes.shape[1]
+    voting = (votes.sum(1) > 0) & (ids >= 0)
+    dom = np.where(voting, votes.argmax(1), -1)
+    count = np.bincount(ids[voting] * C1 + dom[voting], minlength=G * C1).reshape(G, C1)
+    largest = count.argmax(1)  # [G]
+    held, both = np.zeros((G, C1)), np.zeros((G, C1))
+    for gv, lab, w in zip(gid, labels, sig):
+        g, d = ids[gv], dom[gv]
+        ok = d >= 0
+        g, d, lab, w = g[ok], d[ok], lab[ok], np.asarray(w, np.float64)[ok]
+        key = g * C1 + d
+        total = np.bincount(key, w, G * C1).reshape(G, C1)  # part (g, d) visible here
+        own = np.bincount(key, w * (lab == d), G * C1).reshape(G, C1)  # ... voting its own label
+        in_largest = d == largest[g]
+        to = np.bincount(g[in_largest] * C1 + lab[in_largest], w[in_largest], G * C1).reshape(G, C1)
+        big = total[np.arange(G), largest][:, None]  # [G, 1] the largest part's weight here
+        holds = (own > 0.5 * total) & (total > 0) & (big > 0)
+        held += holds
+        both += holds & (to > 0.5 * big)
+    return both / np.maximum(held, 1)
 
 
 def _coherence(x: np.ndarray, lab: np.ndarray, k: int = 8) -> dict[int, float]:

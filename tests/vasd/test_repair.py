@@ -3,7 +3,7 @@ import pytest
 
 from gaussdet.errors import ConfigError
 from gaussdet.io.detections import Detections, ImageDetections
-from gaussdet.vasd.repair import RepairConfig, gaussian_votes, repaired_stats, split_groups
+from gaussdet.vasd.repair import RepairConfig, gaussian_votes, misread_share, repaired_stats, split_groups
 from gaussdet.vasd.stats import ViewStats
 from gaussdet.vasd.vasd import vasd_from_stats
 
@@ -113,3 +113,42 @@ def test_cross_guard_keeps_a_misread_object_whole_and_splits_merged_objects():
     assert len(np.unique(split_groups(ids, table, x, RepairConfig(max_cross=0.3)))) == 2
     with pytest.raises(ConfigError):
         RepairConfig(max_cross=1.5)
+
+
+@pytest.mark.parametrize("wrong", [2, 0])
+def test_misread_guard_judges_the_parts_view_by_view(wrong):
+    """Two labels on one group. Misread (wrong = 2) or missed (wrong = 0, background): a side
+    seen only from the viewpoints that misread the object (``wrong`` for all of it there,
+    label 1 from the others); merged (another object, or the table): each side gets its own
+    label in every view. Summed votes split both; the views tell them apart."""
+    rng = np.random.default_rng(3)
+    n, V = 200, 12
+    x = rng.uniform(0, 1, (n, 3))
+    side = x[:, 0] > 0.6
+
+    def views(misread):
+        gid, lab = [], []
+        for v in range(V):
+            if misread:  # views 0-3 see the side and misread everything; 4-11 read it right, side hidden
+                g = np.arange(n) if v < 4 else np.nonzero(~side)[0]
+                lab.append(np.full(len(g), wrong if v < 4 else 1, np.int64))
+            else:  # the side is another object (or the table), its label in every view
+                g = np.arange(n)
+                lab.append(np.where(side, wrong, 1).astype(np.int64))
+            gid.append(g)
+        return gid, lab, [np.ones(len(g)) for g in gid]
+
+    ids = np.zeros(n, np.int64)
+    cfg = RepairConfig(max_misread=0.5)
+    for misread, parts in ((True, 1), (False, 2)):
+        gid, lab, sig = views(misread)
+        votes = np.zeros((n, 3))
+        for g, lb, w in zip(gid, lab, sig):
+            np.add.at(votes, (g, lb), w)
+        assert misread_share(np.zeros(n, np.int64), votes, gid, lab, sig)[0, wrong] == (1.0 if misread else 0.0)
+        assert len(np.unique(split_groups(ids, votes, x))) == 2  # unguarded: both split
+        assert len(np.unique(split_groups(ids, votes, x, cfg, (gid, lab, sig)))) == parts
+    with pytest.raises(ConfigError):
+        split_groups(ids, votes, x, cfg)  # the guard needs the views
+    with pytest.raises(ConfigError):
+        RepairConfig(max_misread=-0.1)
