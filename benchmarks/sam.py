@@ -152,10 +152,10 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     sam = shaped(sam_model_registry[name](checkpoint=None))
     st = dict(LOWERED, points_per_side=grid)
     out = {}
+    # the same generator with its products through MKL, or with torch's per-mask upscaling
+    paths = {"mkl": onednn.disabled, "torch_upscale": lambda: mock.patch.object(sam_source, "CPU_KERNELS", False)}
     for label, ref in (("fast", False), ("mkl", False), ("torch_upscale", False), ("reference", True)):
-        with onednn.disabled() if label == "mkl" else \
-                mock.patch.object(sam_source, "CPU_KERNELS", False) if label == "torch_upscale" else \
-                contextlib.nullcontext():
+        with paths.get(label, contextlib.nullcontext)():
             grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
             seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
             t = time.perf_counter()

@@ -70,28 +70,26 @@ def mask_stats(low: np.ndarray, taps_y, taps_x, thr: float, offset: float = 1.0,
     Returns counts [M, 3] int64 (pixels above thr + offset, thr - offset, thr) and boxes
     [M, 4] int64 xyxy, max inclusive, of the pixels above thr ([0, 0, 0, 0] if none: SAM's
     ``batched_mask_to_box`` convention)."""
-    m = len(low)
-    counts = np.zeros((m, 3), np.int64)
-    boxes = np.zeros((m, 4), np.int64)
-    threads = nb.get_num_threads() if threads is None else threads
-    fy, wy = taps_y
-    fx, wx = taps_x
+    counts = np.zeros((len(low), 3), np.int64)
+    boxes = np.zeros((len(low), 4), np.int64)
     levels = np.array([thr + offset, thr - offset, thr], np.float32)
-    run_blocks(_stats_rows, [(lo, hi, low, fy, wy, fx, wx, levels, counts, boxes)
-                             for lo, hi in row_blocks(m, threads, min_rows=1)], threads)
+    _over_masks(_stats_rows, len(low), threads, low, *taps_y, *taps_x, levels, counts, boxes)
     return counts, boxes
 
 
 def mask_bitmaps(low: np.ndarray, taps_y, taps_x, thr: float, threads: int | None = None) -> np.ndarray:
     """low: [M, n, n] float32 -> [M, H, W] bool, the upscaled logits above thr (the
     arithmetic of :func:`mask_stats`)."""
-    fy, wy = taps_y
-    fx, wx = taps_x
-    out = np.zeros((len(low), len(fy), len(fx)), np.bool_)
-    threads = nb.get_num_threads() if threads is None else threads
-    run_blocks(_bitmap_rows, [(lo, hi, low, fy, wy, fx, wx, np.float32(thr), out)
-                              for lo, hi in row_blocks(len(low), threads, min_rows=1)], threads)
+    out = np.zeros((len(low), len(taps_y[0]), len(taps_x[0])), np.bool_)
+    _over_masks(_bitmap_rows, len(low), threads, low, *taps_y, *taps_x, np.float32(thr), out)
     return out
+
+
+def _over_masks(kernel, m: int, threads: int | None, *args) -> None:
+    """``kernel(lo, hi, *args)`` for blocks of the m masks, one block a thread (numba's
+    thread count unless given)."""
+    threads = nb.get_num_threads() if threads is None else threads
+    run_blocks(kernel, [(lo, hi, *args) for lo, hi in row_blocks(m, threads, min_rows=1)], threads)
 
 
 @njit(nogil=True, error_model="numpy")

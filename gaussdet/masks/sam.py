@@ -54,7 +54,12 @@ CPU_KERNELS = True
 def stability_score(logits: np.ndarray, threshold: float = 0.0, offset: float = 1.0) -> np.ndarray:
     """SAM's stability: IoU of the masks thresholded at +offset and -offset."""
     hi = (logits > threshold + offset).sum((-1, -2))
-    lo = (logits > threshold - offset).sum((-1, -2))
+    return stability_from_counts(hi, (logits > threshold - offset).sum((-1, -2)))
+
+
+def stability_from_counts(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """Stability from the pixel counts above +offset (hi) and -offset (lo): hi / lo (0 for
+    an empty mask)."""
     return hi / np.maximum(lo, 1)
 
 

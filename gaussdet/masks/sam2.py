@@ -25,7 +25,7 @@ from PIL import Image
 from gaussdet.errors import GaussDetError
 from gaussdet.masks._upscale_kernels import composite_taps, mask_bitmaps, mask_stats
 from gaussdet.masks.langsplat import write_mask_files
-from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, stability_score
+from gaussdet.masks.sam import SETTINGS, dedupe_levels, first_filters, stability_from_counts, stability_score
 from gaussdet.utils.hf import hf_model
 
 DEFAULT_MODEL = "facebook/sam2.1-hiera-large"
@@ -118,7 +118,7 @@ def sam2_segmenter(model: str | None = None, device: str | None = None, settings
                 taps = [composite_taps(n, n, n, out) for n, out in zip(low.shape[-2:], (h, w))]
             lows = np.ascontiguousarray(low[torch.as_tensor(rows), torch.as_tensor(levels)].numpy(), np.float32)
             counts, boxes = mask_stats(lows, *taps, 0.0)
-            stab = counts[:, 0] / np.maximum(counts[:, 1], 1)  # stability_score's rule
+            stab = stability_from_counts(counts[:, 0], counts[:, 1])
             ok = first_filters(None, iou[rows, levels], stab, st, area=counts[:, 2])
             for j in np.nonzero(ok)[0]:
                 for part, x in zip(kept[levels[j]], (lows[j].copy(), iou[rows[j], levels[j]], stab[j], boxes[j])):
