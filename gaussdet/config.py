@@ -210,7 +210,8 @@ class RunConfig:
         return replace(self, grouping=grouping, vasd=self.vasd.paper(), query=self.query.paper(), preset="paper")
 
     def chosen(self, paper: bool = False, *, vote_candidates: int | None = None, occlusion_aware: bool | None = None,
-               repair: bool | None = None, repair_coherence: float | None = None, referring_prior: str | None = None,
+               repair: bool | None = None, repair_coherence: float | None = None, repair_misread: float | None = None,
+               referring_prior: str | None = None,
                view_neighbors: int | None = None, view_transfer: bool | None = None,
                label_maps: str | None = None, presence_threshold: float | None = None,
                count_objects: bool | None = None, label_nms: float | None = None) -> "RunConfig":
@@ -228,6 +229,8 @@ class RunConfig:
             v = replace(v, repair=RepairConfig() if repair else None)
         if repair_coherence is not None and v.repair is not None:
             v = replace(v, repair=replace(v.repair, min_coherence=repair_coherence))
+        if repair_misread is not None and v.repair is not None:
+            v = replace(v, repair=replace(v.repair, max_misread=repair_misread))
         if cfg.label_assignment.startswith("bbox"):
             v = replace(v, repair=None)
         if label_maps is not None:

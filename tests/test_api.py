@@ -209,6 +209,8 @@ def test_repair_coherence_flag_and_a_run_json_from_before_the_guard(tmp_path):
     assert run_config(build_parser().parse_args(base)).vasd.repair.min_coherence == 0.6
     assert run_config(build_parser().parse_args([*base, "--repair-coherence", "0"])).vasd.repair.min_coherence == 0.0
     assert run_config(build_parser().parse_args([*base, "--no-repair", "--repair-coherence", "0.3"])).vasd.repair is None
+    assert run_config(build_parser().parse_args(base)).vasd.repair.max_misread == 1.0  # the misread guard: off
+    assert run_config(build_parser().parse_args([*base, "--repair-misread", "0.4"])).vasd.repair.max_misread == 0.4
     d = RunConfig(labels=("a",)).to_dict()
     del d["vasd"]["repair"]["min_coherence"], d["vasd"]["repair"]["min_share"]
     (tmp_path / "run.json").write_text(json.dumps(d))

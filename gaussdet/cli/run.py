@@ -88,6 +88,10 @@ def run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repair-coherence", type=share,
                    help="group repair keeps a split part only when this share of its Gaussians have most of their 8 "
                         "nearest voting neighbours on its label (default: 0.6; 0: split on votes alone)")
+    p.add_argument("--repair-misread", type=share,
+                   help="group repair keeps a split part only when, view by view, it and the rest of its group share "
+                        "a label in at most this share of the views, either way (an object misread or missed from "
+                        "some viewpoints is all of it there; default: 1, off)")
     p.add_argument("--referring-prior", choices=["gate", "soft", "off"],
                    help="a sentence's groups must score for its head category (default: off: it shuts out the "
                         "object where the detector misreads its category from most views)")
@@ -153,7 +157,7 @@ def run_config(args) -> RunConfig:
         generated_views=generate_config(args))
     cfg = cfg.chosen(args.paper, vote_candidates=args.vote_candidates,
                      occlusion_aware=None if args.significance is None else args.significance == "occlusion-aware",
-                     repair=args.repair, repair_coherence=args.repair_coherence,
+                     repair=args.repair, repair_coherence=args.repair_coherence, repair_misread=args.repair_misread,
                      referring_prior=args.referring_prior, view_neighbors=args.view_neighbors,
                      view_transfer=args.view_transfer, label_maps=args.label_maps,
                      presence_threshold=args.presence_threshold, count_objects=args.count_objects,

@@ -42,13 +42,17 @@ class RepairConfig:
     part's label (an object misread from some views carries both labels on the same
     Gaussians; two merged objects barely vote for each other). A part against background
     is never judged by it: that is the split of an object from the table it touches;
-    max_misread (off: 1): every part beside the largest judged view by view: of the views in
-    which most of its Gaussians vote its label, the share in which most of the largest part's
-    Gaussians vote that label too. A detector that misreads or misses an object from some
-    viewpoints does so for all of it there (a share near 1: the part is the object seen from
-    those viewpoints, background included, a miss); two merged objects, or an object and the
-    table it stands on, get a label each in the same view (near 0). The part is kept only
-    when the share is at most this."""
+    max_misread (off: 1): every part beside the largest judged view by view, both ways: of
+    the views in which most of its Gaussians vote its label, the share in which most of the
+    largest part's Gaussians vote that label too, and of the views in which most of the
+    largest part's Gaussians vote the largest part's label, the share in which most of its
+    own vote it too. A detector that misreads or misses an object from some viewpoints
+    does so for all of it there (both shares near 1: the part is the object seen from those
+    viewpoints, background included, a miss); two merged objects get a label each in the
+    same view (both near 0). The part is kept only when the larger share is at most this.
+    (One way alone lets a part through whose label the largest part's box covers in some
+    views while the largest part's own label is elsewhere: a look-alike read from a few
+    viewpoints, or the lower half of an object standing on another.)"""
 
     min_fraction: float = 0.2
     min_size: int = 20
@@ -165,9 +169,11 @@ def _parts(h: np.ndarray, x: np.ndarray, cfg: RepairConfig, misread: np.ndarray 
 
 
 def misread_share(group_ids: np.ndarray, votes: np.ndarray, gid: list, labels: list, sig: list) -> np.ndarray:
-    """[G, 1 + C] per group and label b: of the views in which most of the group's
-    Gaussians whose dominant label is b vote b, the share in which most of the Gaussians of
-    the group's largest part vote b too (0 where b is never held in a view).
+    """[G, 1 + C] per group and label b, the larger of two shares (0 where no view counts):
+    of the views in which most of the group's Gaussians whose dominant label is b vote b,
+    the share in which most of the Gaussians of the group's largest part vote b too; and
+    of the views in which most of the largest part's Gaussians vote its label a, the share
+    in which most of part b's vote a too.
 
     A Gaussian's part is its dominant label (the argmax of its summed votes); the largest
     part's label is the group's most common one. Majorities are significance-weighted."""
@@ -178,7 +184,8 @@ def misread_share(group_ids: np.ndarray, votes: np.ndarray, gid: list, labels: l
     dom = np.where(voting, votes.argmax(1), -1)
     count = np.bincount(ids[voting] * C1 + dom[voting], minlength=G * C1).reshape(G, C1)
     largest = count.argmax(1)  # [G]
-    held, both = np.zeros((G, C1)), np.zeros((G, C1))
+    rows = np.arange(G)
+    held, both = np.zeros((2, G, C1)), np.zeros((2, G, C1))  # [0]: in the part's views, [1]: in the largest's
     for gv, lab, w in zip(gid, labels, sig):
         g, d = ids[gv], dom[gv]
         ok = d >= 0
@@ -186,13 +193,15 @@ def misread_share(group_ids: np.ndarray, votes: np.ndarray, gid: list, labels: l
         key = g * C1 + d
         total = np.bincount(key, w, G * C1).reshape(G, C1)  # part (g, d) visible here
         own = np.bincount(key, w * (lab == d), G * C1).reshape(G, C1)  # ... voting its own label
+        to_a = np.bincount(key, w * (lab == largest[g]), G * C1).reshape(G, C1)  # ... voting the largest's
         in_largest = d == largest[g]
         to = np.bincount(g[in_largest] * C1 + lab[in_largest], w[in_largest], G * C1).reshape(G, C1)
-        big = total[np.arange(G), largest][:, None]  # [G, 1] the largest part's weight here
+        big = total[rows, largest][:, None]  # [G, 1] the largest part's weight here
         holds = (own > 0.5 * total) & (total > 0) & (big > 0)
-        held += holds
-        both += holds & (to > 0.5 * big)
-    return both / np.maximum(held, 1)
+        big_holds = (own[rows, largest][:, None] > 0.5 * big) & (total > 0)
+        held += holds, big_holds
+        both += holds & (to > 0.5 * big), big_holds & (to_a > 0.5 * total)
+    return (both / np.maximum(held, 1)).max(0)
 
 
 def _coherence(x: np.ndarray, lab: np.ndarray, k: int = 8) -> dict[int, float]:

@@ -152,3 +152,29 @@ def test_misread_guard_judges_the_parts_view_by_view(wrong):
         split_groups(ids, votes, x, cfg)  # the guard needs the views
     with pytest.raises(ConfigError):
         RepairConfig(max_misread=-0.1)
+
+
+def test_misread_guard_judges_both_ways():
+    """A side that takes the largest part's label wherever that label is read (views 0-4,
+    its box covering the side too) and another label only where it is not (views 5-11:
+    an object under it, boxed when this one is missed): no view in which the side holds its
+    label sees the rest vote it, so one way alone keeps it; the way back finds the side
+    voting the largest part's label in 5 of the 8 views that read it."""
+    rng = np.random.default_rng(4)
+    n = 200
+    x = rng.uniform(0, 1, (n, 3))
+    side = x[:, 0] > 0.6
+    gid, lab = [], []
+    for v in range(12):
+        gid.append(np.arange(n))
+        rest = 1 if v < 8 else 0
+        lab.append(np.where(side, 1 if v < 5 else 2, rest).astype(np.int64))
+    sig = [np.ones(n) for _ in gid]
+    votes = np.zeros((n, 3))
+    for g, lb, w in zip(gid, lab, sig):
+        np.add.at(votes, (g, lb), w)
+    ids = np.zeros(n, np.int64)
+    assert misread_share(ids, votes, gid, lab, sig)[0, 2] == pytest.approx(5 / 8)
+    assert len(np.unique(split_groups(ids, votes, x))) == 2  # unguarded: split
+    assert len(np.unique(split_groups(ids, votes, x, RepairConfig(max_misread=0.6), (gid, lab, sig)))) == 1
+    assert len(np.unique(split_groups(ids, votes, x, RepairConfig(max_misread=0.7), (gid, lab, sig)))) == 2
