@@ -50,9 +50,9 @@ class RepairConfig:
     does so for all of it there (both shares near 1: the part is the object seen from those
     viewpoints, background included, a miss); two merged objects get a label each in the
     same view (both near 0). The part is kept only when the larger share is at most this.
-    (One way alone lets a part through whose label the largest part's box covers in some
-    views while the largest part's own label is elsewhere: a look-alike read from a few
-    viewpoints, or the lower half of an object standing on another.)"""
+    One way alone misses a part that votes the largest part's label in most of the views
+    where the largest part holds it, and holds its own label only in views where the
+    largest part does not vote it."""
 
     min_fraction: float = 0.2
     min_size: int = 20
