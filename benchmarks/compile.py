@@ -6,7 +6,8 @@ the package's own ``__pycache__``), so nothing compiled earlier is reused:
 
 * ``kernels``: compile seconds of every kernel, from numba's own compile events
   (``numba:compile``; an inlined helper's time is inside its caller's), while one
-  garden view is rendered, its isolated-groups pass and its pixel weights computed;
+  garden view is rendered, its isolated-groups pass and its pixel weights computed, and
+  four SAM masks scored at full resolution (the mask kernels);
 * ``fresh``: the first and second garden render (648x420, 111,785 Gaussians) of a
   process with an empty cache, and of a second process on the cache the first wrote
   (``warm``): the first render of a fresh install against its second is the target
@@ -65,6 +66,13 @@ if {full}:
     t = time.perf_counter()
     pixel_weights(st.means, st.quats, st.scales, st.opacities, vs, Ks, small.width, small.height, min_weight=1e-3)
     out["pixel_weights_first_s"] = time.perf_counter() - t
+    from gaussdet.masks import _upscale_kernels as uk
+    low = np.random.default_rng(0).normal(size=(4, 256, 256)).astype(np.float32)
+    taps = uk.composite_taps(256, 1024, 1024, 300)
+    t = time.perf_counter()
+    uk.mask_stats(low, taps, taps, 0.0)
+    uk.mask_bitmaps(low, taps, taps, 0.0)
+    out["mask_kernels_first_s"] = time.perf_counter() - t
 starts = {{}}
 comp = {{}}
 for ts, ev in rec.buffer:
@@ -111,7 +119,8 @@ def main() -> None:
     res["kernels"] = {"compile_s": kernels["compile_s"], "signatures": kernels["signatures"],
                       "total_compile_s": round(sum(kernels["compile_s"].values()), 3),
                       "isolated_first_s": round(kernels["isolated_first_s"], 3),
-                      "pixel_weights_first_s": round(kernels["pixel_weights_first_s"], 3)}
+                      "pixel_weights_first_s": round(kernels["pixel_weights_first_s"], 3),
+                      "mask_kernels_first_s": round(kernels["mask_kernels_first_s"], 3)}
     res["notice"] = {"fresh": [ln for ln in err_fresh.splitlines() if "compiling" in ln],
                      "warm": [ln for ln in err_warm.splitlines() if "compiling" in ln]}
     sys.path.insert(0, str(ROOT))

@@ -24,7 +24,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from gaussdet.utils.jit import njit, row_blocks, run_blocks
+from gaussdet.utils.jit import announce_compile, njit, row_blocks, run_blocks
+
+# What each kernel takes to compile on first use (seconds, the 2-core development machine:
+# benchmarks/results/compile.json, ``kernels``); the estimate the compile notice gives.
+_COMPILE_S = {"_stats_rows": 1.1, "_bitmap_rows": 1.0}
 
 
 def composite_taps(n: int, padded: int, cropped: int, out: int) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +92,7 @@ def mask_bitmaps(low: np.ndarray, taps_y, taps_x, thr: float, threads: int | Non
 def _over_masks(kernel, m: int, threads: int | None, *args) -> None:
     """``kernel(lo, hi, *args)`` for blocks of the m masks, one block a thread (numba's
     thread count unless given)."""
+    announce_compile("the mask-scoring kernels", {"_stats_rows": _stats_rows, "_bitmap_rows": _bitmap_rows}, _COMPILE_S)
     threads = nb.get_num_threads() if threads is None else threads
     run_blocks(kernel, [(lo, hi, *args) for lo, hi in row_blocks(m, threads, min_rows=1)], threads)
 

@@ -24,7 +24,7 @@ from torch import Tensor
 from gaussdet.render import _numba, gsplat_backend
 from gaussdet.render._project import RasterSettings, View, project
 from gaussdet.render._raster import build_rows, composite, tiles_to_image
-from gaussdet.utils.log import logger
+from gaussdet.utils.jit import announce_compile
 
 
 @dataclass
@@ -285,36 +285,14 @@ _KERNEL_SETS = {
     "isolated": (_PREPARE + ("isolated", "_per_gaussian_rows", "sum_pairs"), "the CPU renderer's isolated-groups pass"),
     "pixel_weights": (_PREPARE + ("pixel_pairs", "sort_pixel_pairs"), "the CPU renderer's pixel weights"),
 }
-_ANNOUNCED: set[str] = set()
 _PAIRS_PER_PIXEL = [32.0]  # the pixel weights' buffer size: the last view's triplets a pixel, x 1.25
 
 
 def _announce_compile(kind: str) -> None:
-    """One line before a compile the user waits for: once per kernel set and process, only
-    when some of its kernels are neither compiled here nor in numba's on-disk cache."""
-    if kind in _ANNOUNCED:
-        return
-    _ANNOUNCED.add(kind)
+    """One line before a compile the user waits for (:func:`~gaussdet.utils.jit.announce_compile`),
+    once per kernel set and process."""
     names, what = _KERNEL_SETS[kind]
-    todo = [n for n in names if not kernel_cached(getattr(_numba, n))]
-    if todo:
-        secs = max(1, round(sum(_COMPILE_S.get(n, 1.0) for n in todo)))
-        logger.warning(f"compiling {what} (first use, about {secs} s; cached after in {_numba.kernel_cache_dir()})",
-                       extra={"notice": True})
-
-
-def kernel_cached(dispatcher) -> bool:
-    """Whether a numba kernel will run without compiling: compiled in this process, or
-    its on-disk cache index holds an entry for this CPU (numba's own index, read through
-    its cache object; on a numba whose internals differ, assume cached and stay quiet)."""
-    if dispatcher.signatures:
-        return True
-    try:
-        index = dispatcher._cache._cache_file._load_index()
-        magic = dispatcher.targetctx.codegen().magic_tuple()
-        return any(key[1] == magic for key in index)
-    except Exception:  # noqa: BLE001 - private numba API: never fail a render over a notice
-        return True
+    announce_compile(what, {n: getattr(_numba, n) for n in names}, _COMPILE_S)
 
 
 _SCRATCH = threading.local()

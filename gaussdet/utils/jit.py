@@ -5,7 +5,8 @@ the package's ``__pycache__``: one folder for every kernel of the package, which
 compile notice names, and a read-only install (a system site-packages, a container
 image) compiles once, not on every run. numba picks a function's cache folder when it is
 decorated, so :func:`njit` sets it only while it decorates (other numba users keep
-their setting).
+their setting). :func:`announce_compile` says so in one line before a compile the user
+waits for.
 
 :func:`run_blocks` runs a ``nogil`` kernel on blocks of rows from a few threads: the
 training's per-row kernels, where ``parallel=True`` would cost seconds of compile for a
@@ -19,6 +20,8 @@ import os
 import threading
 
 import numba as nb
+
+from gaussdet.utils.log import logger
 
 _NUMBA_CACHE_DIR = nb.config.CACHE_DIR  # $NUMBA_CACHE_DIR at import, or ''
 
@@ -44,6 +47,38 @@ def njit(**options):
             nb.config.CACHE_DIR = before
 
     return decorate
+
+
+_ANNOUNCED: set[str] = set()
+
+
+def announce_compile(what: str, kernels: dict, seconds: dict[str, float]) -> None:
+    """One line before a compile the user waits for: once per ``what`` and process, only
+    when some of ``kernels`` (name -> numba dispatcher) are neither compiled here nor in
+    the on-disk cache. seconds: name -> what it takes to compile on first use (1 s for a
+    name it lacks), the estimate the line gives."""
+    if what in _ANNOUNCED:
+        return
+    _ANNOUNCED.add(what)
+    todo = [n for n, k in kernels.items() if not kernel_cached(k)]
+    if todo:
+        secs = max(1, round(sum(seconds.get(n, 1.0) for n in todo)))
+        logger.warning(f"compiling {what} (first use, about {secs} s; cached after in {kernel_cache_dir()})",
+                       extra={"notice": True})
+
+
+def kernel_cached(dispatcher) -> bool:
+    """Whether a numba kernel will run without compiling: compiled in this process, or
+    its on-disk cache index holds an entry for this CPU (numba's own index, read through
+    its cache object; on a numba whose internals differ, assume cached and stay quiet)."""
+    if dispatcher.signatures:
+        return True
+    try:
+        index = dispatcher._cache._cache_file._load_index()
+        magic = dispatcher.targetctx.codegen().magic_tuple()
+        return any(key[1] == magic for key in index)
+    except Exception:  # noqa: BLE001 - private numba API: never fail a run over a notice
+        return True
 
 
 _POOL: concurrent.futures.ThreadPoolExecutor | None = None
