@@ -171,7 +171,7 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
     pts = build_point_grid(grid) * np.array([img.shape[1], img.shape[0]])
     coords = torch.as_tensor(pred.transform.apply_coords(pts, img.shape[:2]), dtype=torch.float32)
     t = time.perf_counter()
-    for _ in grid_masks(sam, pred.features, coords):  # the decoder alone, every mask (the worst case)
+    for _ in grid_masks(sam, pred.features, coords, input_size=pred.input_size):  # the decoder alone, every mask
         pass
     t_dec = time.perf_counter() - t
     ok, worst = same_masks(out["fast"][1], out["reference"][1])

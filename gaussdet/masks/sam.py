@@ -232,7 +232,8 @@ def grid_segmenter(sam, settings: dict | None = None, update: dict | None = None
         score, bitmaps = _full_resolution(sam.image_encoder.img_size, sam.prompt_encoder.mask_input_size,
                                           pred.input_size, (h, w), thr, dev)
         kept = [([], [], [], []) for _ in range(3)]  # low-res logits, IoU, stability, box per level
-        for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"]):
+        for index, low, iou in grid_masks(sam, pred.features, coords, min_iou=st["pred_iou_thresh"],
+                                          input_size=pred.input_size):
             stab, area, box = score(low)
             index, iou = index.cpu().numpy(), iou.cpu().numpy()
             ok = first_filters(None, iou, stab, st, area=area)

@@ -14,17 +14,29 @@ arithmetic is done here in another order, exactly (no approximation, the same we
   [256, 56] matrix instead of a [256, 128] projection and back;
 - masks are upscaled only for prompts with a mask whose predicted IoU can pass the
   generator's first filter (the filters of :func:`~gaussdet.masks.sam.levels_from_multimask`
-  drop every other mask whatever its pixels);
+  drop every other mask whatever its pixels), and only over the image tokens whose
+  low-res logits ``postprocess_masks`` reads (given the image's size: the padding below or
+  beside a non-square image, a quarter of a LeRF frame's tokens, is cropped away unread;
+  the upscaling is per token, so the rest is the same);
+- the last attention runs for the IoU token and the three multimask tokens alone (the
+  other three tokens' outputs are never read);
 - the products that meet the image tokens go through :func:`gaussdet.utils.onednn.linear`
   (oneDNN's float32 matmul, about twice MKL's on AMD CPUs), the image tokens passed as
-  the weight, so that neither side is copied or transposed.
+  the weight, so that neither side is copied or transposed;
+- on a CPU, batches of prompts are decoded side by side, one torch thread each: a single
+  batch's many small products and passes over the tokens keep two threads waiting on each
+  other (about a third of the decoder's time on 2 cores). The numbers are those of one
+  stream (tested).
 
 The result equals ``MaskDecoder(..., multimask_output=True)`` up to float rounding
-(checked against it in ``tests/masks/test_sam_decoder.py`` and ``benchmarks/sam.py``).
+(checked against it in ``tests/masks/test_sam_model.py`` and ``benchmarks/sam.py``).
 """
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
+import itertools
 import math
 
 import torch
@@ -35,15 +47,20 @@ from gaussdet.utils.onednn import exact_gelu, linear
 
 @torch.no_grad()
 def grid_masks(model, features: torch.Tensor, coords: torch.Tensor, min_iou: float | None = None,
-               batch: int = 4):
+               batch: int = 4, input_size: tuple[int, int] | None = None, streams: int | None = None):
     """Decode point prompts on one image; yield the masks worth post-processing.
 
     model: a ``segment_anything`` ``Sam``.
     features: [1, 256, 64, 64] the image embedding (``SamPredictor.features``).
     coords: [P, 2] point prompts in the model's input frame (``ResizeLongestSide``).
     min_iou: keep the masks whose predicted IoU is at least this (None: all).
+    input_size: (h, w) of the resized image inside the model's padded input
+    (``SamPredictor.input_size``): the logits that ``postprocess_masks`` does not read
+    (past :func:`read_extent`) are not computed and come out 0. None: all are computed.
+    streams: batches decoded at once on a CPU, each on one thread of its own (None: torch's
+    thread count; on another device, 1).
     Yields (index [M] into the P*3 multimask outputs (prompt*3 + k), low-res logits
-    [M, 256, 256], predicted IoU [M]) per batch of prompts with any mask kept.
+    [M, 256, 256], predicted IoU [M]) per batch of prompts with any mask kept, in order.
     """
     dec, pe_enc = model.mask_decoder, model.prompt_encoder
     image = (features + pe_enc.no_mask_embed.weight.reshape(1, -1, 1, 1))[0].flatten(1).T  # [4096, 256]
@@ -51,7 +68,12 @@ def grid_masks(model, features: torch.Tensor, coords: torch.Tensor, min_iou: flo
     layers = dec.transformer.layers
     first = _Shared(layers[0], image, pos)
     out_tokens = torch.cat([dec.iou_token.weight, dec.mask_tokens.weight], 0)  # [5, 256]
-    for start in range(0, len(coords), batch):
+    side = math.isqrt(image.shape[0])
+    extent = (side, side) if input_size is None else read_extent(model, input_size)
+    read = torch.tensor([0, 2, 3, 4])  # the IoU token and the multimask outputs' tokens
+
+    @torch.no_grad()  # grad mode is per thread
+    def decode(start):
         pts = coords[start : start + batch, None, :]
         labels = torch.ones(pts.shape[:2], dtype=torch.int64, device=pts.device)
         sparse, _ = pe_enc(points=(pts, labels), boxes=None, masks=None)
@@ -60,19 +82,48 @@ def grid_masks(model, features: torch.Tensor, coords: torch.Tensor, min_iou: flo
         for layer in layers[1:]:
             queries, keys = _layer(layer, queries, keys, tokens, pos)
         t = dec.transformer
+        queries, tokens = queries[:, read], tokens[:, read]  # a token's output depends on it alone from here
         queries = t.norm_final_attn(queries + _token_to_image(t.final_attn_token_to_image, queries + tokens, keys,
                                                                  keys + pos))
         iou = dec.iou_prediction_head(queries[:, 0])[:, 1:]  # [B, 3]: the multimask outputs
         keep = torch.ones_like(iou, dtype=torch.bool) if min_iou is None else iou >= min_iou
         rows = keep.any(1).nonzero()[:, 0]
         if len(rows) == 0:
-            continue
-        mlps = dec.output_hypernetworks_mlps  # mask k reads output token k + 1 (token 0 is the IoU token)
-        hyper = torch.stack([mlps[k](queries[rows, k + 1]) for k in (1, 2, 3)], 1)  # [b, 3, 32]
-        logits = _upscale(dec.output_upscaling, keys, rows, hyper)
+            return None
+        mlps = dec.output_hypernetworks_mlps  # mask k reads output token k + 1, here at k
+        hyper = torch.stack([mlps[k](queries[rows, k]) for k in (1, 2, 3)], 1)  # [b, 3, 32]
+        logits = _upscale(dec.output_upscaling, keys, rows, hyper, extent)
         sel = keep[rows]
         index = (start + rows[:, None]) * 3 + torch.arange(3, device=rows.device)
-        yield index[sel], logits[sel], iou[rows][sel]
+        return index[sel], logits[sel], iou[rows][sel]
+
+    if streams is None:
+        streams = torch.get_num_threads() if image.device.type == "cpu" else 1
+    starts = range(0, len(coords), batch)
+    for out in map(decode, starts) if streams <= 1 else _in_streams(decode, starts, streams):
+        if out is not None:
+            yield out
+
+
+def _in_streams(fn, items, streams: int):
+    """fn over items on ``streams`` threads of one torch thread each, yielded in order, up to
+    two items a thread ahead (a batch in flight holds tens of MB). A batch's many
+    small products and passes over [4096, 256] tokens keep two torch threads waiting on each
+    other; two batches side by side, one thread each, do not."""
+    n = torch.get_num_threads()
+    pool = concurrent.futures.ThreadPoolExecutor(streams, initializer=torch.set_num_threads, initargs=(1,),
+                                                 thread_name_prefix="gaussdet-sam-decoder")
+    items = iter(items)
+    try:
+        ahead = collections.deque(pool.submit(fn, x) for x in itertools.islice(items, 2 * streams))
+        while ahead:
+            out = ahead.popleft().result()
+            for x in itertools.islice(items, 1):
+                ahead.append(pool.submit(fn, x))
+            yield out
+    finally:
+        pool.shutdown(cancel_futures=True)
+        torch.set_num_threads(n)  # a worker's setting is the default of threads made later
 
 
 class _Shared:
@@ -158,8 +209,11 @@ def _first_layer(layer, shared, tokens, image, pos):
     t2i = layer.cross_attn_token_to_image
     n = t2i.num_heads
     qh = _heads(t2i.q_proj(queries + tokens), n)  # [B, n, T, d]
-    w = torch.softmax(qh @ _heads(shared.k, n).transpose(-1, -2) / math.sqrt(qh.shape[-1]), -1)
-    queries = layer.norm2(queries + t2i.out_proj((w @ _heads(shared.v, n)).transpose(-3, -2).flatten(-2)))
+    b, _, T, d = qh.shape
+    qh = qh.transpose(0, 1).reshape(n, b * T, d)  # the prompts' tokens side by side: the shared keys not expanded
+    w = torch.softmax(qh @ _heads(shared.k, n).transpose(-1, -2) / math.sqrt(d), -1)  # [n, B*T, 4096]
+    mixed = (w @ _heads(shared.v, n)).view(n, b, T, d).permute(1, 2, 0, 3).flatten(-2)  # [B, T, n*d]
+    queries = layer.norm2(queries + t2i.out_proj(mixed))
     queries = layer.norm3(queries + layer.mlp(queries))
     keys = _image_to_token(layer.cross_attn_image_to_token, shared.q_i2t[None], queries + tokens, queries, image[None])
     return queries, layer.norm4(keys)
@@ -176,27 +230,46 @@ def _layer(layer, queries, keys, tokens, pos):
     return queries, layer.norm4(keys)
 
 
-def _upscale(up, keys, rows, hyper):
+def read_extent(model, input_size: tuple[int, int]) -> tuple[int, int]:
+    """(rows, columns) of the 64x64 image tokens whose low-res logits
+    ``Sam.postprocess_masks`` reads for an image resized to input_size (h, w): the crop to
+    input_size at the model's input resolution, plus the bilinear's neighbour."""
+    low = model.prompt_encoder.mask_input_size  # (256, 256)
+    f = model.image_encoder.img_size // low[0]  # input pixels a low-res pixel
+    n = 4  # low-res pixels a token, per axis (two stride-2 transposed convolutions)
+    return tuple(-(-min(m, -(-s // f) + 1) // n) for m, s in zip(low, input_size))
+
+
+def _upscale(up, keys, rows, hyper, extent):
     """``output_upscaling`` then the hypernetwork product, kept token-major: a 2x2
     stride-2 transposed convolution is one matrix product per input pixel, so the
     [4096, 256] tokens never go through a convolution layout. One prompt at a time, its
     activations in place: on a CPU, fresh tensors of a batch's size cost more in page
-    faults than the products themselves.
-    keys: [B, 4096, 256]; rows: [b] the prompts to upscale; hyper: [b, 3, 32] -> logits [b, 3, 256, 256]."""
+    faults than the products themselves. Every step reads one token alone, so only the
+    extent's tokens are upscaled; the logits beyond are 0.
+    keys: [B, 4096, 256]; rows: [b] the prompts to upscale; hyper: [b, 3, 32];
+    extent: (rows, columns) of tokens -> logits [b, 3, 256, 256]."""
     conv1, norm, act1, conv2, act2 = up
-    b, n = len(rows), keys.shape[1]
-    side = math.isqrt(n)
+    side = math.isqrt(keys.shape[1])
+    th, tw = extent
+    b, n = len(rows), th * tw
     w1 = conv1.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a, b, 64), 256]
     w2 = conv2.weight.permute(0, 2, 3, 1).flatten(1).T.contiguous()  # [(a', b', 32), 64]
     b1, b2 = conv1.bias.repeat(4), conv2.bias.repeat(4)
     out = keys.new_empty(b, 3, n * 16)
     for i, r in enumerate(rows.tolist()):
-        x = linear(keys[r], w1, b1).view(n, 4, -1)
+        # a crop of whole rows is a view; of columns, a copy
+        k = keys[r, : th * side] if tw == side else keys[r].view(side, side, -1)[:th, :tw].reshape(n, -1)
+        x = linear(k, w1, b1).view(n, 4, -1)
         x = _gelu_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d: channels
         x = linear(x.view(-1, x.shape[-1]), w2, b2, act=act2)  # [(pixel, a, b), (a', b', 32)]
         out[i] = linear(hyper[i], x.view(n * 16, -1))  # [3, (pixel, a, b, a', b')]
-    lg = out.view(b, 3, side, side, 2, 2, 2, 2)  # (mask, i, j, a, b, a', b')
-    return lg.permute(0, 1, 2, 4, 6, 3, 5, 7).reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
+    lg = out.view(b, 3, th, tw, 2, 2, 2, 2).permute(0, 1, 2, 4, 6, 3, 5, 7)  # (mask, i, a, a', j, b, b')
+    if (th, tw) == (side, side):
+        return lg.reshape(b, 3, 4 * side, 4 * side)  # y = 4i+2a+a', x = 4j+2b+b'
+    full = keys.new_zeros(b, 3, 4 * side, 4 * side)
+    full[:, :, : 4 * th, : 4 * tw].unflatten(3, (tw, 2, 2)).unflatten(2, (th, 2, 2)).copy_(lg)  # no interim copy
+    return full
 
 
 def _gelu_(act, x):

@@ -118,7 +118,7 @@ def test_fast_decoder_equals_segment_anything_decoder():
     """grid_masks reorders MaskDecoder's arithmetic; logits and IoUs agree to rounding."""
     pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
     pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
-    from gaussdet.masks.sam_decoder import grid_masks, reference_logits
+    from gaussdet.masks.sam_decoder import grid_masks, read_extent, reference_logits
 
     sam = _shaped_sam()
     feats = torch.randn(1, 256, 64, 64, generator=torch.Generator().manual_seed(1))
@@ -136,6 +136,20 @@ def test_fast_decoder_equals_segment_anything_decoder():
     assert float(v[15] - v[14]) > 1e-4
     index, _, iou = (torch.cat(x) for x in zip(*grid_masks(sam, feats, coords, min_iou=thr)))
     assert index.tolist() == (ref_iou.flatten() >= thr).nonzero()[:, 0].tolist() and (iou >= thr).all()
+    # a non-square image: the tokens postprocess_masks reads (rows here, columns there) are
+    # upscaled, the same logits; nothing beyond is computed (0)
+    for size, extent in (((756, 1024), (48, 64)), ((1024, 600), (64, 38))):
+        assert read_extent(sam, size) == extent
+        _, cropped, _ = (torch.cat(x) for x in zip(*grid_masks(sam, feats, coords, input_size=size)))
+        h, w = 4 * extent[0], 4 * extent[1]
+        torch.testing.assert_close(cropped[..., :h, :w], logits[..., :h, :w], atol=1e-4 * ref.abs().max().item(),
+                                   rtol=0)
+        assert not cropped[..., h:, :].any() and not cropped[..., w:].any()
+    # batches decoded side by side, one torch thread each: the same numbers, in order, and
+    # the caller's thread count back afterwards
+    threads = torch.get_num_threads()
+    one, two = ([torch.cat(x) for x in zip(*grid_masks(sam, feats, coords, min_iou=thr, streams=s))] for s in (1, 2))
+    assert all(torch.equal(a, b) for a, b in zip(one, two)) and torch.get_num_threads() == threads
 
 
 def test_fast_generator_keeps_the_same_masks():
