@@ -6,7 +6,8 @@ real size (a call costs the same whatever its weights), on an input of a LeRF fr
 sentences. Published GPU figures for the same models stand beside them, with their source.
 
 - The mask sources, SAM (ViT-B, ViT-H) and SAM 2.1 (Hiera tiny, small, base-plus, large),
-  are read from ``benchmarks/sam.py``'s JSON (``--sam-json``; it must be this machine's):
+  are read from ``benchmarks/sam.py``'s JSONs (``--sam-json``, one or more runs, each
+  row naming its file; they must be this machine's):
   ``gaussdet masks --source sam`` / ``sam2``'s generator on one image, LangSplat's 32x32
   grid, every mask through the predicted-IoU filter (random IoUs are near 0; real SAM
   passes most masks at LaGa's 0.7), the stability filter, NMS and LaGa's rules as they are.
@@ -22,7 +23,8 @@ sentences. Published GPU figures for the same models stand beside them, with the
 
 Processors, tokenizers and box post-processing are not timed (milliseconds against these).
 
-    python benchmarks/cost.py [--only qwen,owlv2,...] [--sam-json benchmarks/results/sam.json] \
+    python benchmarks/cost.py [--only qwen,owlv2,...] \
+        [--sam-json benchmarks/results/sam.json benchmarks/results/sam2.json] \
         [--reuse benchmarks/results/cost.json] > benchmarks/results/cost.json
 
 ``--reuse FILE`` takes the rows of the models not in ``--only`` from an earlier run's JSON
@@ -70,17 +72,17 @@ def _timed(fn, repeat: int = 1):
 MASK_NAMES = {"vit_b": "SAM ViT-B", "vit_l": "SAM ViT-L", "vit_h": "SAM ViT-H"}
 
 
-def mask_sources(sam_json: Path) -> dict:
-    """The mask sources' rows from benchmarks/sam.py's JSON (seconds an image, this machine)."""
+def mask_sources(sam_jsons: list[Path]) -> dict:
+    """The mask sources' rows from benchmarks/sam.py's JSONs (seconds an image, this machine)."""
     import json
 
-    measured = json.loads(sam_json.read_text())
     rows = {}
-    for name, row in measured["models"].items():
-        key = f"sam_{name}" if name in MASK_NAMES else name
-        model = MASK_NAMES.get(name) or f"SAM 2.1 Hiera-{name[5:]}"
-        rows[key] = {"model": model, "seconds_per_call": row["seconds_per_image"], "per_prompt_s": 0.0,
-                     "calls": "one an image", "dtype": "float32", "from": f"{sam_json.name} (benchmarks/sam.py)"}
+    for sam_json in sam_jsons:
+        for name, row in json.loads(sam_json.read_text())["models"].items():
+            key = f"sam_{name}" if name in MASK_NAMES else name
+            model = MASK_NAMES.get(name) or f"SAM 2.1 Hiera-{name[5:]}"
+            rows[key] = {"model": model, "seconds_per_call": row["seconds_per_image"], "per_prompt_s": 0.0,
+                         "calls": "one an image", "dtype": "float32", "from": f"{sam_json.name} (benchmarks/sam.py)"}
     return rows
 
 
@@ -275,11 +277,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--only", default=",".join(MEASURES))
-    ap.add_argument("--sam-json", default=str(Path(__file__).parent / "results" / "sam.json"))
+    ap.add_argument("--sam-json", nargs="+", default=[str(Path(__file__).parent / "results" / n)
+                                                      for n in ("sam.json", "sam2.json")])
     ap.add_argument("--reuse", help="an earlier cost.json: the rows of the models not in --only")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    rows = mask_sources(Path(a.sam_json))
+    rows = mask_sources([Path(x) for x in a.sam_json])
     only = [k for k in a.only.split(",") if k]
     if a.reuse:
         import json
