@@ -39,7 +39,7 @@ from gaussdet.boxes import nms
 from gaussdet.errors import GaussDetError
 from gaussdet.masks import _upscale_kernels
 from gaussdet.masks.langsplat import write_mask_files
-from gaussdet.masks.sam_decoder import grid_masks
+from gaussdet.masks.sam_decoder import grid_masks, low_res_read
 from gaussdet.masks.sam_encoder import set_image
 from gaussdet.utils.torch_pair import pair_problem
 
@@ -318,7 +318,7 @@ def _upscaler(img_size: int, input_size: tuple[int, int], original_size: tuple[i
     def up(low):
         n = low.shape[-1]
         f = img_size // n
-        r, c = min(n, -(-ih // f) + 1), min(n, -(-iw // f) + 1)
+        r, c = low_res_read(n, img_size, input_size)
         x = F.interpolate(low[None, None, :r, :c], (r * f, c * f), mode="bilinear", align_corners=False)
         return F.interpolate(x[..., :ih, :iw], original_size, mode="bilinear", align_corners=False)[0, 0]
 

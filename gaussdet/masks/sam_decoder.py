@@ -230,14 +230,19 @@ def _layer(layer, queries, keys, tokens, pos):
     return queries, layer.norm4(keys)
 
 
+def low_res_read(n: int, img_size: int, input_size: tuple[int, int]) -> tuple[int, int]:
+    """(rows, columns) of the n x n low-res logits that ``Sam.postprocess_masks`` reads for
+    an image resized to input_size (h, w) inside the img_size square: the crop to input_size
+    at the model's input resolution, plus the bilinear's neighbour."""
+    f = img_size // n  # input pixels a low-res pixel
+    return tuple(min(n, -(-s // f) + 1) for s in input_size)
+
+
 def read_extent(model, input_size: tuple[int, int]) -> tuple[int, int]:
-    """(rows, columns) of the 64x64 image tokens whose low-res logits
-    ``Sam.postprocess_masks`` reads for an image resized to input_size (h, w): the crop to
-    input_size at the model's input resolution, plus the bilinear's neighbour."""
-    low = model.prompt_encoder.mask_input_size  # (256, 256)
-    f = model.image_encoder.img_size // low[0]  # input pixels a low-res pixel
+    """(rows, columns) of the 64x64 image tokens whose low-res logits :func:`low_res_read` keeps."""
     n = 4  # low-res pixels a token, per axis (two stride-2 transposed convolutions)
-    return tuple(-(-min(m, -(-s // f) + 1) // n) for m, s in zip(low, input_size))
+    low = low_res_read(model.prompt_encoder.mask_input_size[0], model.image_encoder.img_size, input_size)
+    return tuple(-(-m // n) for m in low)
 
 
 def _upscale(up, keys, rows, hyper, extent):
