@@ -25,8 +25,7 @@ arithmetic is done here in another order, exactly (no approximation, the same we
   the weight, so that neither side is copied or transposed;
 - on a CPU, batches of prompts are decoded side by side, one torch thread each: a single
   batch's many small products and passes over the tokens keep two threads waiting on each
-  other (about a third of the decoder's time on 2 cores). The numbers are those of one
-  stream (tested).
+  other. The numbers are those of one stream (tested).
 
 The result equals ``MaskDecoder(..., multimask_output=True)`` up to float rounding
 (checked against it in ``tests/masks/test_sam_model.py`` and ``benchmarks/sam.py``).
