@@ -16,6 +16,12 @@ product through ``F.linear`` (MKL) instead of oneDNN (:mod:`gaussdet.utils.onedn
 ``torch_upscale_seconds_per_image`` the same generator with every mask upscaled through
 torch to be scored (``sam.CPU_KERNELS = False``, the path of other devices) instead of
 counted by the compiled kernels of :mod:`gaussdet.masks._upscale_kernels`.
+``torch_decoder_seconds_per_image`` the same generator with the decoder on its torch path
+(``sam_decoder.CPU_KERNELS = False``, the path of other devices: no LayerNorm in place, no
+folded convolution) instead of :mod:`gaussdet.masks._decoder_kernels`. This machine's speed changes
+within minutes (other tenants), so the generator and its torch-decoder path alternate
+``--repeats`` times and each reports its best (``repeats_s``: every time), and the encoder
+and decoder alone are the best of as many; the other paths run once.
 Random masks are large and alike, so box NMS keeps only a few of them: ``mask_check`` compares both paths
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
@@ -46,6 +52,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import emit, machine  # noqa: E402
 from gaussdet.masks import sam as sam_source  # noqa: E402
+from gaussdet.masks import sam_decoder  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
 from gaussdet.masks.sam_decoder import grid_masks  # noqa: E402
 from gaussdet.masks.sam_encoder import set_image  # noqa: E402
@@ -144,36 +151,46 @@ def same_masks(a, b) -> tuple[bool, float]:
     return worst >= 0.99, worst
 
 
-def time_model(name: str, grid: int, img: np.ndarray) -> dict:
+def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     from segment_anything import SamPredictor, sam_model_registry
     from segment_anything.utils.amg import build_point_grid
 
     torch.manual_seed(0)
     sam = shaped(sam_model_registry[name](checkpoint=None))
     st = dict(LOWERED, points_per_side=grid)
-    out = {}
-    # the same generator with its products through MKL, or with torch's per-mask upscaling
-    paths = {"mkl": onednn.disabled, "torch_upscale": lambda: mock.patch.object(sam_source, "CPU_KERNELS", False)}
-    for label, ref in (("fast", False), ("mkl", False), ("torch_upscale", False), ("reference", True)):
+    out, runs = {}, {}
+    # the same generator with its products through MKL, with torch's per-mask upscaling, or
+    # with the decoder's torch path; the generator and its torch-decoder path, the pair the
+    # decoder's kernels are judged by, alternate ``repeats`` times (the best of each is
+    # reported: this machine's speed changes within minutes), the rest run once
+    paths = {"mkl": onednn.disabled, "torch_upscale": lambda: mock.patch.object(sam_source, "CPU_KERNELS", False),
+             "torch_decoder": lambda: mock.patch.object(sam_decoder, "CPU_KERNELS", False)}
+    order = [("fast", False), ("torch_decoder", False)] * repeats + [("mkl", False), ("torch_upscale", False),
+                                                                     ("reference", True)]
+    for label, ref in order:
         with paths.get(label, contextlib.nullcontext)():
             grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
             seg = grid_segmenter(sam, st, LOWERED_UPDATE, reference=ref)
             t = time.perf_counter()
             layers, _ = seg(img)
-        out[label] = (time.perf_counter() - t, layers)
+        runs.setdefault(label, []).append(time.perf_counter() - t)
+        out[label] = (min(runs[label]), layers)
     t = time.perf_counter()
     SamPredictor(sam).set_image(img)  # segment-anything's image encoder alone
     t_ref_enc = time.perf_counter() - t
     pred = SamPredictor(sam)
-    t = time.perf_counter()
-    set_image(pred, img)  # the fast path's
-    t_enc = time.perf_counter() - t
+    t_enc, t_dec = [], []
     pts = build_point_grid(grid) * np.array([img.shape[1], img.shape[0]])
-    coords = torch.as_tensor(pred.transform.apply_coords(pts, img.shape[:2]), dtype=torch.float32)
-    t = time.perf_counter()
-    for _ in grid_masks(sam, pred.features, coords, input_size=pred.input_size):  # the decoder alone, every mask
-        pass
-    t_dec = time.perf_counter() - t
+    for _ in range(repeats):
+        t = time.perf_counter()
+        set_image(pred, img)  # the fast path's
+        t_enc.append(time.perf_counter() - t)
+        coords = torch.as_tensor(pred.transform.apply_coords(pts, img.shape[:2]), dtype=torch.float32)
+        t = time.perf_counter()
+        for _ in grid_masks(sam, pred.features, coords, input_size=pred.input_size):  # the decoder alone, every mask
+            pass
+        t_dec.append(time.perf_counter() - t)
+    t_enc, t_dec = min(t_enc), min(t_dec)
     ok, worst = same_masks(out["fast"][1], out["reference"][1])
     check = {ref: grid_segmenter(sam, CHECK, CHECK_UPDATE, reference=ref)(img)[0] for ref in (False, True)}
     check_ok, check_worst = same_masks(check[False], check[True])
@@ -183,6 +200,9 @@ def time_model(name: str, grid: int, img: np.ndarray) -> dict:
             "mkl_same_masks": same_masks(out["fast"][1], out["mkl"][1])[0],
             "torch_upscale_seconds_per_image": round(out["torch_upscale"][0], 1),
             "torch_upscale_same_masks": same_masks(out["fast"][1], out["torch_upscale"][1])[0],
+            "torch_decoder_seconds_per_image": round(out["torch_decoder"][0], 1),
+            "torch_decoder_same_masks": same_masks(out["fast"][1], out["torch_decoder"][1])[0],
+            "repeats_s": {k: [round(x, 1) for x in v] for k, v in runs.items() if len(v) > 1},
             "encoder_s": round(t_enc, 1),
             "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),
@@ -199,13 +219,15 @@ def main() -> None:
     ap.add_argument("--models", nargs="+", default=["vit_b"],
                     choices=["vit_b", "vit_l", "vit_h", *(f"sam2_{s}" for s in HIERA)])
     ap.add_argument("--grid", type=int, default=SETTINGS["points_per_side"])
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="SAM: how many times the generator and its torch-decoder path alternate")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     h, w = 728, 986
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
     models = {name: time_sam2(name[5:], args.grid, img) if name.startswith("sam2_") else
-              time_model(name, args.grid, img) for name in args.models}
+              time_model(name, args.grid, img, args.repeats) for name in args.models}
     masks = np.zeros((300, h // 4, w // 4), bool)  # LangSplat segments at 1080p at most; a quarter here for time
     for i in range(len(masks)):
         y0, x0 = rng.integers(0, masks.shape[1] - 20), rng.integers(0, masks.shape[2] - 20)

@@ -114,11 +114,19 @@ def _shaped_sam():
     return sam.eval()
 
 
-def test_fast_decoder_equals_segment_anything_decoder():
-    """grid_masks reorders MaskDecoder's arithmetic; logits and IoUs agree to rounding."""
+@pytest.mark.parametrize("kernels", [True, False], ids=["cpu-kernels", "torch"])
+def test_fast_decoder_equals_segment_anything_decoder(kernels, monkeypatch):
+    """grid_masks reorders MaskDecoder's arithmetic; logits and IoUs agree to rounding, on the
+    CPU kernel path (the LayerNorms in place, the first convolution folded) and on torch's
+    (the path of other devices). 10 prompts in batches of 4: the last batch is partial."""
     pytest.importorskip("torchvision", reason="segment-anything imports torchvision (the models stage installs it)")
     pytest.importorskip("segment_anything", reason="pip install 'gaussdet[sam]'")
+    from gaussdet.masks import sam_decoder
     from gaussdet.masks.sam_decoder import grid_masks, read_extent, reference_logits
+
+    monkeypatch.setattr(sam_decoder, "CPU_KERNELS", kernels)
+    calls, norm_keyed = [], sam_decoder._decoder_kernels.norm_keyed
+    monkeypatch.setattr(sam_decoder._decoder_kernels, "norm_keyed", lambda *a: calls.append(1) or norm_keyed(*a))
 
     sam = _shaped_sam()
     feats = torch.randn(1, 256, 64, 64, generator=torch.Generator().manual_seed(1))
@@ -150,6 +158,7 @@ def test_fast_decoder_equals_segment_anything_decoder():
     threads = torch.get_num_threads()
     one, two = ([torch.cat(x) for x in zip(*grid_masks(sam, feats, coords, min_iou=thr, streams=s))] for s in (1, 2))
     assert all(torch.equal(a, b) for a, b in zip(one, two)) and torch.get_num_threads() == threads
+    assert bool(calls) == kernels  # the path under test is the one that ran
 
 
 def test_fast_generator_keeps_the_same_masks():
