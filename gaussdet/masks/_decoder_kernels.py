@@ -18,8 +18,8 @@ import numpy as np
 
 from gaussdet.utils.jit import announce_compile, njit, row_blocks, run_blocks
 
-# What the kernel takes to compile on first use (seconds, the 2-core development machine;
-# measured as benchmarks/results/compile.json's kernels are); the compile notice's estimate.
+# What each kernel takes to compile on first use (seconds): the compile notice's estimate.
+# A guess from kernels of their size, not yet measured (benchmarks/compile.py does not time them).
 _COMPILE_S = {"_norm_keyed_rows": 0.5, "_token_major_rows": 0.3}
 
 
@@ -31,7 +31,7 @@ def norm_keyed(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float, 
     mean, rstd: [N] written, each row's mean and 1 / sqrt(variance + eps) before.
     threads: row blocks run at once (``nogil``).
     """
-    announce_compile("the SAM decoder kernel", {"_norm_keyed_rows": _norm_keyed_rows}, _COMPILE_S)
+    announce_compile("the SAM decoder kernels", _KERNELS, _COMPILE_S)
     blocks = [(lo, hi, x, weight, bias, np.float32(eps), pos, keyed, mean, rstd)
               for lo, hi in row_blocks(len(x), threads, 512)]
     run_blocks(_norm_keyed_rows, blocks, threads)
@@ -65,7 +65,7 @@ def token_major_to_image(out: np.ndarray, th: int, tw: int, full: np.ndarray) ->
     steps (a, b) and (a', b'), then K masks; full: [M, K, H, W] written at y = 4i + 2a + a',
     x = 4j + 2b + b' for y < 4*th, x < 4*tw (the rest is left as it is).
     """
-    announce_compile("the SAM decoder kernel", {"_token_major_rows": _token_major_rows}, _COMPILE_S)
+    announce_compile("the SAM decoder kernels", _KERNELS, _COMPILE_S)
     _token_major_rows(out, th, tw, full)
 
 
@@ -78,3 +78,6 @@ def _token_major_rows(out, th, tw, full):
                 for x in range(4 * tw):
                     j, b, b2 = x // 4, (x // 2) % 2, x % 2
                     full[p, m, y, x] = out[p, (((i * tw + j) * 2 + a) * 2 + b) * 4 + a2 * 2 + b2, m]
+
+
+_KERNELS = {"_norm_keyed_rows": _norm_keyed_rows, "_token_major_rows": _token_major_rows}
