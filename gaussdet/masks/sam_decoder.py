@@ -52,8 +52,9 @@ import torch.nn.functional as F
 from gaussdet.masks import _decoder_kernels
 from gaussdet.utils.onednn import exact_gelu, linear
 
-# False: on a CPU too, the image-to-token attention and its LayerNorm go through torch (the
-# path other devices take) instead of :func:`gaussdet.masks._decoder_kernels.attend_norm`
+# False: on a CPU too, the decoder takes the torch path of other devices (fresh image-token
+# tensors, torch's LayerNorm and permutation, the first convolution unfolded) instead of the
+# buffers, :mod:`gaussdet.masks._decoder_kernels` and :class:`_Conv1Fold`
 CPU_KERNELS = True
 
 
@@ -115,7 +116,7 @@ def grid_masks(model, features: torch.Tensor, coords: torch.Tensor, min_iou: flo
             return None
         mlps = dec.output_hypernetworks_mlps  # mask k reads output token k + 1, here at k
         hyper = torch.stack([mlps[k](queries[rows, k]) for k in (1, 2, 3)], 1)  # [b, 3, 32]
-        logits = _upscale(dec.output_upscaling, keys, rows, hyper, extent, fold and (lambda r: fold(ws, r)))
+        logits = _upscale(dec.output_upscaling, keys, rows, hyper, extent, fold and (lambda r: fold(ws, r)), kernels)
         sel = keep[rows]
         index = (start + rows[:, None]) * 3 + torch.arange(3, device=rows.device)
         return index[sel], logits[sel], iou[rows][sel]
@@ -220,27 +221,37 @@ def _token_to_image(attn, q, keys, keyed):
     return attn.out_proj(out.transpose(1, 2).flatten(2))
 
 
-def _image_to_token(attn, image_q, tokens_k, tokens_v, residual):
-    """Image tokens image_q [B or 1, 4096, 256] attending to prompt tokens [B, T, 256],
-    contracted through the tokens: the image side meets [256, n*T] and [n*T, 256] only.
-    Returns residual [B or 1, 4096, 256] + the attention, in one product (into residual
-    itself when it holds B prompts' tokens)."""
-    n, B = attn.num_heads, tokens_k.shape[0]
+def _tokens_side(attn, tokens_k, tokens_v):
+    """The prompt tokens' side of an image-to-token attention, contracted: image queries x
+    meet ``x @ qk^T + bias`` ([B, n*T, 256], [B, n*T]: each head's query projection against
+    its keys, unscaled) and the weights meet vo [B, n*T, 256] (each head's values through
+    the output projection, its bias riding on them: a head's weights over the tokens sum
+    to 1). Returns qk, bias, vo and the head size d."""
+    n = attn.num_heads
     kh = _heads(attn.k_proj(tokens_k), n)  # [B, n, T, d]
     vh = _heads(attn.v_proj(tokens_v), n)
     d = kh.shape[-1]
     wq = attn.q_proj.weight.view(n, d, -1)  # [n, d, 256]
     qk = (kh @ wq).flatten(1, 2)  # [B, n*T, 256]
     bias = (kh * attn.q_proj.bias.view(n, 1, d)).sum(-1).flatten(1)  # [B, n*T]
+    wo = attn.out_proj.weight.view(-1, n, d).permute(1, 2, 0)  # [n, d, 256]
+    vo = (vh @ wo).flatten(1, 2) + attn.out_proj.bias / n  # [B, n*T, 256]
+    return qk, bias, vo, d
+
+
+def _image_to_token(attn, image_q, tokens_k, tokens_v, residual):
+    """Image tokens image_q [B or 1, 4096, 256] attending to prompt tokens [B, T, 256],
+    contracted through the tokens: the image side meets [256, n*T] and [n*T, 256] only.
+    Returns residual [B or 1, 4096, 256] + the attention, in one product (into residual
+    itself when it holds B prompts' tokens)."""
+    n, B = attn.num_heads, tokens_k.shape[0]
+    qk, bias, vo, d = _tokens_side(attn, tokens_k, tokens_v)
     if image_q.shape[0] == 1:  # shared image tokens: one product for all prompts, no expanded copy
         scores = linear(qk.flatten(0, 1), image_q[0]).view(B, -1, image_q.shape[1])
     else:
         scores = torch.stack([linear(qk[b], image_q[b]) for b in range(B)])  # [B, n*T, 4096]
     scores = (scores + bias[..., None]).div_(math.sqrt(d))
     w = _softmax_tokens(scores.view(B, n, -1, scores.shape[-1]))  # over the T tokens of each head
-    wo = attn.out_proj.weight.view(-1, n, d).permute(1, 2, 0)  # [n, d, 256]
-    # the output bias rides on the values: each head's weights over the tokens sum to 1
-    vo = (vh @ wo).flatten(1, 2) + attn.out_proj.bias / n  # [B, n*T, 256]
     w = w.flatten(1, 2).transpose(1, 2)
     if residual.shape[0] == B:  # the prompts' own image tokens, not read again: added to in place
         return residual.baddbmm_(w, vo)
@@ -256,14 +267,8 @@ def _image_to_token_norm(attn, norm, image_q, tokens_k, tokens_v, residual, pos,
     product into keys, and :func:`~gaussdet.masks._decoder_kernels.norm_keyed` normalises
     keys in place."""
     n, B = attn.num_heads, tokens_k.shape[0]
-    kh = _heads(attn.k_proj(tokens_k), n)  # [B, n, T, d]
-    vh = _heads(attn.v_proj(tokens_v), n)
-    d = kh.shape[-1]
-    wq = attn.q_proj.weight.view(n, d, -1)  # [n, d, 256]
-    qk = (kh @ wq).flatten(1, 2).div_(math.sqrt(d))  # [B, n*T, 256]
-    bias = (kh * attn.q_proj.bias.view(n, 1, d)).sum(-1).flatten(1).div_(math.sqrt(d))  # [B, n*T]
-    wo = attn.out_proj.weight.view(-1, n, d).permute(1, 2, 0)  # [n, d, 256]
-    vo = (vh @ wo).flatten(1, 2) + attn.out_proj.bias / n  # [B, n*T, 256]; rows of the weights sum to 1
+    qk, bias, vo, d = _tokens_side(attn, tokens_k, tokens_v)
+    qk, bias = qk.div_(math.sqrt(d)), bias.div_(math.sqrt(d))  # the scale inside the product
     keys, keyed = ws.keys, ws.keyed
     g, beta = norm.weight.detach().numpy(), norm.bias.detach().numpy()
     threads = torch.get_num_threads()
@@ -313,8 +318,9 @@ def _first_layer(layer, shared, tokens, image, pos, ws=None):
     n = t2i.num_heads
     qh = _heads(t2i.q_proj(queries + tokens), n)  # [B, n, T, d]
     b, _, T, d = qh.shape
-    qh = qh.transpose(0, 1).reshape(n, b * T, d) / math.sqrt(d)  # the prompts' tokens side by side: the shared
-    w = torch.softmax(qh @ shared.k_t, -1)  # [n, B*T, 4096]                  keys not expanded
+    # the prompts' tokens side by side: the shared keys are not expanded
+    qh = qh.transpose(0, 1).reshape(n, b * T, d) / math.sqrt(d)
+    w = torch.softmax(qh @ shared.k_t, -1)  # [n, B*T, 4096]
     mixed = (w @ shared.v).view(n, b, T, d).permute(1, 2, 0, 3).flatten(-2)  # [B, T, n*d]
     queries = layer.norm2(queries + t2i.out_proj(mixed))
     queries = layer.norm3(queries + layer.mlp(queries))
@@ -403,7 +409,7 @@ def _crop(t, extent, side):
     return t.view(side, side, *t.shape[1:])[:th, :tw].reshape(th * tw, *t.shape[1:])
 
 
-def _upscale(up, keys, rows, hyper, extent, first=None, chunk=1024):
+def _upscale(up, keys, rows, hyper, extent, first=None, kernels=False, chunk=1024):
     """``output_upscaling`` then the hypernetwork product, kept token-major: a 2x2
     stride-2 transposed convolution is one matrix product per input pixel, so the
     [4096, 256] tokens never go through a convolution layout. One prompt at a time, its
@@ -414,7 +420,8 @@ def _upscale(up, keys, rows, hyper, extent, first=None, chunk=1024):
     keys: [B, 4096, 256]; rows: [b] the prompts to upscale; hyper: [b, 3, 32];
     extent: (rows, columns) of tokens; first: prompt index -> (lo, hi) -> the first
     convolution's output [hi - lo, 256] on the extent's tokens lo to hi (:class:`_Conv1Fold`),
-    or None -> logits [b, 3, 256, 256]."""
+    or None; kernels: the CPU path's (logits moved to the image layout by
+    :func:`~gaussdet.masks._decoder_kernels.token_major_to_image`) -> logits [b, 3, 256, 256]."""
     conv1, norm, act1, conv2, act2 = up
     side = math.isqrt(keys.shape[1])
     th, tw = extent
@@ -436,7 +443,7 @@ def _upscale(up, keys, rows, hyper, extent, first=None, chunk=1024):
             x = linear(x.view(-1, x.shape[-1]), w2, b2, act=act2)  # [(pixel, a, b), (a', b', 32)]
             # [(pixel, a, b, a', b'), 3]
             torch.mm(x.view(-1, hyper.shape[-1]), hyper[i].T, out=out[i, lo * 16 : hi * 16])
-    if out.device.type == "cpu" and out.dtype == torch.float32 and CPU_KERNELS:
+    if kernels:
         full = keys.new_empty(b, 3, 4 * side, 4 * side)
         full[:, :, 4 * th :] = 0
         full[:, :, :, 4 * tw :] = 0
