@@ -22,8 +22,25 @@ def machine() -> dict:
         "threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu(),
         "speed": speed(),
     }
+
+
+def cpu() -> dict:
+    """The CPU's model and widest vector unit (Linux: /proc/cpuinfo; elsewhere empty): the
+    development machine is not always the same host, and float32 products on an AVX-512
+    core and on an AVX2-only one differ by more than its minute-to-minute speed."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    first = dict(line.split(":", 1) for line in text.split("\n\n")[0].splitlines() if ":" in line)
+    first = {k.strip(): v.strip() for k, v in first.items()}
+    flags = set(first.get("flags", "").split())
+    isa = next((x for x in ("avx512f", "avx2", "avx", "sse4_2", "asimd") if x in flags), "")
+    return {"model": first.get("model name", ""), "family": first.get("cpu family", ""),
+            "model_number": first.get("model", ""), "vector": isa}
 
 
 def speed() -> dict:

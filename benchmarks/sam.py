@@ -26,7 +26,11 @@ Random masks are large and alike, so box NMS keeps only a few of them: ``mask_ch
 again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds survive;
 ``same_masks`` is true when, in both comparisons, both paths keep the same count per level
 and every kept mask matches with IoU >= 0.99. Also times the image encoder alone, and ``masks_update``
-vectorised against the pair-by-pair loop it replaced. Prints one JSON object.
+vectorised against the pair-by-pair loop it replaced. ``gmac`` counts the image's multiply-adds
+(:func:`products`); ``matmul_floor_s`` is what they take at this machine's float32 product speed
+measured in the same run (``matmul_gflops``, the faster of a reading before and after the
+timings), ``matmul_fraction`` that floor over ``seconds_per_image``: how near the products'
+speed the generator runs, a ratio that holds when the machine's speed does not. Prints one JSON object.
 
 SAM 2 (``--models sam2_tiny sam2_large``, any of tiny, small, base-plus, large): the generator
 of ``gaussdet masks --source sam2`` (transformers' ``Sam2Model`` at the released size, random
@@ -50,7 +54,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import emit, machine  # noqa: E402
+from benchmarks._common import emit, machine, speed  # noqa: E402
 from gaussdet.masks import sam as sam_source  # noqa: E402
 from gaussdet.masks import sam_decoder  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
@@ -151,13 +155,40 @@ def same_masks(a, b) -> tuple[bool, float]:
     return worst >= 0.99, worst
 
 
+def products(sam, img: np.ndarray, grid: int) -> dict:
+    """Multiply-adds an image (GMAC), counted by torch's ``FlopCounterMode``: the encoder's
+    as segment-anything's own forward has them (the counter does not see inside the fused
+    attention of :func:`~gaussdet.masks.sam_encoder.image_embedding`, the same products),
+    the decoder's on its CPU path with every product through MKL, on one stream, for the
+    grid's prompts from two counts (a part once an image, a part a prompt)."""
+    from segment_anything import SamPredictor
+    from segment_anything.utils.amg import build_point_grid
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def count(fn) -> float:
+        with torch.no_grad(), onednn.disabled(), FlopCounterMode(display=False) as fc:
+            fn()
+        return fc.get_total_flops() / 2e9
+
+    pred = SamPredictor(sam)
+    encoder = count(lambda: pred.set_image(img))
+    pts = build_point_grid(grid) * np.array([img.shape[1], img.shape[0]])
+    coords = torch.as_tensor(pred.transform.apply_coords(pts, img.shape[:2]), dtype=torch.float32)
+    a, b = (count(lambda: list(grid_masks(sam, pred.features, coords[:n], input_size=pred.input_size, streams=1)))
+            for n in (16, 32))
+    decoder = a + (b - a) / 16 * (len(coords) - 16)
+    return {"encoder": round(encoder, 1), "decoder": round(decoder, 1), "decoder_a_prompt": round((b - a) / 16, 4)}
+
+
 def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     from segment_anything import SamPredictor, sam_model_registry
     from segment_anything.utils.amg import build_point_grid
 
     torch.manual_seed(0)
-    sam = shaped(sam_model_registry[name](checkpoint=None))
+    sam = shaped(sam_model_registry[name](checkpoint=None)).requires_grad_(False)  # the counter needs it
     st = dict(LOWERED, points_per_side=grid)
+    gmac = products(sam, img, grid)
+    before = speed()
     out, runs = {}, {}
     # the same generator with its products through MKL, with torch's per-mask upscaling, or
     # with the decoder's torch path; the generator and its torch-decoder path, the pair the
@@ -194,6 +225,10 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     ok, worst = same_masks(out["fast"][1], out["reference"][1])
     check = {ref: grid_segmenter(sam, CHECK, CHECK_UPDATE, reference=ref)(img)[0] for ref in (False, True)}
     check_ok, check_worst = same_masks(check[False], check[True])
+    # what the image's products take at this machine's 2048^2 float32 product speed, the
+    # faster of its readings before and after the timings (the floor is not flattered)
+    gflops = max(before["matmul_gflops"], speed()["matmul_gflops"])
+    floor = 2 * (gmac["encoder"] + gmac["decoder"]) / gflops
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
             "speedup": round(out["reference"][0] / out["fast"][0], 2),
             "mkl_seconds_per_image": round(out["mkl"][0], 1),
@@ -206,6 +241,8 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
             "encoder_s": round(t_enc, 1),
             "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),
+            "gmac": gmac, "matmul_gflops": gflops, "matmul_floor_s": round(floor, 1),
+            "matmul_fraction": round(floor / out["fast"][0], 2),
             "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"), out["fast"][1])},
             "same_masks": ok and check_ok, "worst_mask_iou": round(min(worst, check_worst), 5),
             "mask_check": {"grid": "12x12", "kept_masks": {lv: len(x) for lv, x in zip(("default", "s", "m", "l"),

@@ -1,11 +1,11 @@
 """Float32 matrix products through oneDNN on a CPU.
 
 For float32 ``torch.matmul`` and ``F.linear`` call MKL's sgemm, which on AMD CPUs takes
-its AVX2 path: about 130 GFLOPS on this project's two EPYC (AVX-512) cores, against
-220-300 for oneDNN's float32 matmul on the same products (``benchmarks/sam.py`` times the
-SAM stage both ways). Both are IEEE float32 products, errors ~1e-7 relative; only the
-blocking, so the order of the sums, differs. Anything else (a GPU, another dtype,
-autograd) goes through ``F.linear``.
+its AVX2 path: about 130 GFLOPS on two EPYC cores with AVX-512, against 220-300 for
+oneDNN's float32 matmul on the same products. On a CPU without AVX-512 both take AVX2
+(``benchmarks/sam.py`` times the SAM stage both ways and names the CPU). Both are IEEE
+float32 products, errors ~1e-7 relative; only the blocking, so the order of the sums,
+differs. Anything else (a GPU, another dtype, autograd) goes through ``F.linear``.
 """
 
 from __future__ import annotations
