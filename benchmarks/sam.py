@@ -28,9 +28,10 @@ again on a 12x12 grid with NMS and the overlap rules lowered too, where hundreds
 and every kept mask matches with IoU >= 0.99. Also times the image encoder alone, and ``masks_update``
 vectorised against the pair-by-pair loop it replaced. ``gmac`` counts the image's multiply-adds
 (:func:`products`); ``matmul_floor_s`` is what they take at this machine's float32 product speed
-measured in the same run (``matmul_gflops``, the faster of a reading before and after the
-timings), ``matmul_fraction`` that floor over ``seconds_per_image``: how near the products'
-speed the generator runs, a ratio that holds when the machine's speed does not. Prints one JSON object.
+measured in the same run (``matmul_gflops``: :func:`product_gflops`, the faster of a reading
+before and after the timings), ``matmul_fraction`` that floor over ``seconds_per_image``: how
+near the products' speed the generator runs, a ratio that holds when the machine's speed does
+not. Prints one JSON object.
 
 SAM 2 (``--models sam2_tiny sam2_large``, any of tiny, small, base-plus, large): the generator
 of ``gaussdet masks --source sam2`` (transformers' ``Sam2Model`` at the released size, random
@@ -180,6 +181,17 @@ def products(sam, img: np.ndarray, grid: int) -> dict:
     return {"encoder": round(encoder, 1), "decoder": round(decoder, 1), "decoder_a_prompt": round((b - a) / 16, 4)}
 
 
+def product_gflops() -> int:
+    """The faster of MKL's (``machine()``'s reading) and oneDNN's 2048^2 float32 product, GFLOPS
+    (on a CPU with AVX-512 oneDNN's is the faster; the generator's products take it)."""
+    a = torch.randn(2048, 2048)
+    onednn.linear(a, a)
+    t = time.perf_counter()
+    for _ in range(4):
+        onednn.linear(a, a)
+    return max(speed()["matmul_gflops"], round(4 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9))
+
+
 def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     from segment_anything import SamPredictor, sam_model_registry
     from segment_anything.utils.amg import build_point_grid
@@ -188,7 +200,7 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     sam = shaped(sam_model_registry[name](checkpoint=None)).requires_grad_(False)  # the counter needs it
     st = dict(LOWERED, points_per_side=grid)
     gmac = products(sam, img, grid)
-    before = speed()
+    before = product_gflops()
     out, runs = {}, {}
     # the same generator with its products through MKL, with torch's per-mask upscaling, or
     # with the decoder's torch path; the generator and its torch-decoder path, the pair the
@@ -227,7 +239,7 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     check_ok, check_worst = same_masks(check[False], check[True])
     # what the image's products take at this machine's 2048^2 float32 product speed, the
     # faster of its readings before and after the timings (the floor is not flattered)
-    gflops = max(before["matmul_gflops"], speed()["matmul_gflops"])
+    gflops = max(before, product_gflops())
     floor = 2 * (gmac["encoder"] + gmac["decoder"]) / gflops
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
             "speedup": round(out["reference"][0] / out["fast"][0], 2),
