@@ -21,19 +21,23 @@ _OFF = False
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, act=None,
            onednn: bool | None = None) -> torch.Tensor:
-    """``act(F.linear(x, weight, bias))`` (act: an activation module or None), the exact
-    GELU fused into oneDNN's product.
+    """``act(F.linear(x, weight, bias))`` (act: an activation module or None); on oneDNN's
+    path the exact GELU runs in place on the product.
 
     x: [..., K]; weight: [N, K] (any strides); bias: [N] or None. Returns [..., N].
     onednn: force the path (None: oneDNN where it applies, see :func:`available`).
     """
     use = _applies(x, weight, bias) if onednn is None else onednn
-    fuse = use and act is not None and exact_gelu(act)
-    if use:
-        y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "gelu" if fuse else "none", [], "none" if fuse else "")
-    else:
+    if not use:
         y = F.linear(x, weight, bias)
-    return y if act is None or fuse else act(y)
+        return y if act is None else act(y)
+    y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+    if act is None:
+        return y
+    # torch's GELU in place rather than oneDNN's fused GELU post-op: the same values, and on
+    # an AVX2 EPYC SAM's MLP product [4096, 768] x [768, 3072] took 195 ms with the post-op
+    # against 145 without it, plus a few ms for the GELU (hand-timed)
+    return torch.ops.aten.gelu_(y) if exact_gelu(act) else act(y)
 
 
 def exact_gelu(act) -> bool:
