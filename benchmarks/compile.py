@@ -7,7 +7,8 @@ the package's own ``__pycache__``), so nothing compiled earlier is reused:
 * ``kernels``: compile seconds of every kernel, from numba's own compile events
   (``numba:compile``; an inlined helper's time is inside its caller's), while one
   garden view is rendered, its isolated-groups pass and its pixel weights computed, and
-  four SAM masks scored at full resolution (the mask kernels);
+  four SAM masks scored at full resolution (the mask kernels), and the SAM decoder's two
+  kernels run once;
 * ``fresh``: the first and second garden render (648x420, 111,785 Gaussians) of a
   process with an empty cache, and of a second process on the cache the first wrote
   (``warm``): the first render of a fresh install against its second is the target
@@ -73,6 +74,14 @@ if {full}:
     uk.mask_stats(low, taps, taps, 0.0)
     uk.mask_bitmaps(low, taps, taps, 0.0)
     out["mask_kernels_first_s"] = time.perf_counter() - t
+    from gaussdet.masks import _decoder_kernels as dk
+    x, pos = (np.random.default_rng(1).normal(size=(64, 256)).astype(np.float32) for _ in range(2))
+    keyed, mean, rstd = np.empty_like(x), np.empty(64, np.float32), np.empty(64, np.float32)
+    up = np.zeros((1, 4 * 4 * 16, 3), np.float32)
+    t = time.perf_counter()
+    dk.norm_keyed(x, np.ones(256, np.float32), np.zeros(256, np.float32), 1e-6, pos, keyed, mean, rstd)
+    dk.token_major_to_image(up, 4, 4, np.zeros((1, 3, 16, 16), np.float32))
+    out["decoder_kernels_first_s"] = time.perf_counter() - t
 starts = {{}}
 comp = {{}}
 for ts, ev in rec.buffer:
@@ -120,7 +129,8 @@ def main() -> None:
                       "total_compile_s": round(sum(kernels["compile_s"].values()), 3),
                       "isolated_first_s": round(kernels["isolated_first_s"], 3),
                       "pixel_weights_first_s": round(kernels["pixel_weights_first_s"], 3),
-                      "mask_kernels_first_s": round(kernels["mask_kernels_first_s"], 3)}
+                      "mask_kernels_first_s": round(kernels["mask_kernels_first_s"], 3),
+                      "decoder_kernels_first_s": round(kernels["decoder_kernels_first_s"], 3)}
     res["notice"] = {"fresh": [ln for ln in err_fresh.splitlines() if "compiling" in ln],
                      "warm": [ln for ln in err_warm.splitlines() if "compiling" in ln]}
     sys.path.insert(0, str(ROOT))

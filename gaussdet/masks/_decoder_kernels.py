@@ -18,9 +18,9 @@ import numpy as np
 
 from gaussdet.utils.jit import announce_compile, njit, row_blocks, run_blocks
 
-# What each kernel takes to compile on first use (seconds): the compile notice's estimate.
-# A guess from kernels of their size, not yet measured (benchmarks/compile.py does not time them).
-_COMPILE_S = {"_norm_keyed_rows": 0.5, "_token_major_rows": 0.3}
+# What each kernel takes to compile on first use (seconds, the 2-core development machine:
+# benchmarks/results/compile.json, ``kernels``); the estimate the compile notice gives.
+_COMPILE_S = {"_norm_keyed_rows": 0.3, "_token_major_rows": 0.2}
 
 
 def norm_keyed(x: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float, pos: np.ndarray,

@@ -28,7 +28,7 @@ from gaussdet.utils.jit import announce_compile, njit, row_blocks, run_blocks
 
 # What each kernel takes to compile on first use (seconds, the 2-core development machine:
 # benchmarks/results/compile.json, ``kernels``); the estimate the compile notice gives.
-_COMPILE_S = {"_stats_rows": 1.1, "_bitmap_rows": 1.0}
+_COMPILE_S = {"_stats_rows": 0.8, "_bitmap_rows": 0.6}
 
 
 def composite_taps(n: int, padded: int, cropped: int, out: int) -> tuple[np.ndarray, np.ndarray]:

@@ -276,9 +276,9 @@ def _use_numba(backend: str, means: Tensor) -> bool:
 
 # What each kernel takes to compile on first use (seconds, the 2-core development machine:
 # benchmarks/results/compile.json); the inputs of the one-line notice below.
-_COMPILE_S = {"_project_rows": 1.9, "_fix_runs": 0.3, "_records_rows": 0.4, "_bin_count": 0.2, "_bin_fill": 0.2,
-              "composite": 10.4, "_per_gaussian_rows": 0.3, "sum_pairs": 0.4, "isolated": 15.6, "pixel_pairs": 9.7,
-              "sort_pixel_pairs": 0.9}
+_COMPILE_S = {"_project_rows": 1.6, "_fix_runs": 0.3, "_records_rows": 0.4, "_bin_count": 0.2, "_bin_fill": 0.2,
+              "composite": 8.5, "_per_gaussian_rows": 0.2, "sum_pairs": 0.3, "isolated": 13.2, "pixel_pairs": 6.9,
+              "sort_pixel_pairs": 0.6}
 _PREPARE = ("_project_rows", "_fix_runs", "_records_rows", "_bin_count", "_bin_fill")
 _KERNEL_SETS = {
     "render": (_PREPARE + ("composite", "_per_gaussian_rows", "sum_pairs"), "the CPU renderer"),
