@@ -43,18 +43,23 @@ def cpu() -> dict:
             "model_number": first.get("model", ""), "vector": isa}
 
 
+def matmul_gflops(product=torch.matmul) -> float:
+    """GFLOPS of ``product(a, a)`` for a 2048^2 float32 a, after one untimed call."""
+    a = torch.randn(2048, 2048)
+    product(a, a)
+    t = time.perf_counter()
+    for _ in range(4):
+        product(a, a)
+    return 4 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+
+
 def speed() -> dict:
     """How fast this machine is right now (about a second): the same machine has run the
     same code 2-3 times slower on another day, so a run's timings are compared with each
     other, and with another run's only as far as these agree. ``matmul_gflops``: a 2048^2
     fp32 product; ``new_memory_gbps`` / ``reused_memory_gbps``: a 256 MB tensor doubled
     into a fresh tensor (page faults included) and into one already written."""
-    a = torch.randn(2048, 2048)
-    a @ a
-    t = time.perf_counter()
-    for _ in range(4):
-        a @ a
-    gflops = 4 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+    gflops = matmul_gflops()
     x = torch.ones(64 * 2**20)  # 256 MB
     out = torch.empty_like(x)
     rates = []

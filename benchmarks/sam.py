@@ -55,7 +55,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import emit, machine, speed  # noqa: E402
+from benchmarks._common import emit, machine, matmul_gflops  # noqa: E402
 from gaussdet.masks import sam as sam_source  # noqa: E402
 from gaussdet.masks import sam_decoder  # noqa: E402
 from gaussdet.masks.sam import SETTINGS, UPDATE, grid_segmenter, masks_update  # noqa: E402
@@ -184,12 +184,7 @@ def products(sam, img: np.ndarray, grid: int) -> dict:
 def product_gflops() -> int:
     """The faster of MKL's (``machine()``'s reading) and oneDNN's 2048^2 float32 product, GFLOPS
     (on a CPU with AVX-512 oneDNN's is the faster; the generator's products take it)."""
-    a = torch.randn(2048, 2048)
-    onednn.linear(a, a)
-    t = time.perf_counter()
-    for _ in range(4):
-        onednn.linear(a, a)
-    return max(speed()["matmul_gflops"], round(4 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9))
+    return round(max(matmul_gflops(), matmul_gflops(onednn.linear)))
 
 
 def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:

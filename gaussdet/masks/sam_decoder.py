@@ -21,8 +21,8 @@ arithmetic is done here in another order, exactly (no approximation, the same we
 - the last attention runs for the IoU token and the three multimask tokens alone (the
   other three tokens' outputs are never read);
 - the products that meet the image tokens go through :func:`gaussdet.utils.onednn.linear`
-  (oneDNN's float32 matmul, about twice MKL's on AMD CPUs), the image tokens passed as
-  the weight, so that neither side is copied or transposed;
+  (oneDNN's float32 matmul, about twice MKL's on AMD CPUs with AVX-512), the image tokens
+  passed as the weight, so that neither side is copied or transposed;
 - on a CPU, batches of prompts are decoded side by side, one torch thread each: a single
   batch's many small products and passes over the tokens keep two threads waiting on each
   other. The numbers are those of one stream (tested);
@@ -50,7 +50,7 @@ import torch
 import torch.nn.functional as F
 
 from gaussdet.masks import _decoder_kernels
-from gaussdet.utils.onednn import exact_gelu, linear
+from gaussdet.utils.onednn import activate_, linear
 
 # False: on a CPU too, the decoder takes the torch path of other devices (fresh image-token
 # tensors, torch's LayerNorm and permutation, the first convolution unfolded) instead of the
@@ -439,7 +439,8 @@ def _upscale(up, keys, rows, hyper, extent, first=None, kernels=False, chunk=102
         for lo in range(0, n, chunk):
             hi = min(n, lo + chunk)
             x = conv(lo, hi).view(hi - lo, 4, -1)
-            x = _gelu_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))  # LayerNorm2d: channels
+            # LayerNorm2d: over the channels
+            x = activate_(act1, F.layer_norm(x, x.shape[-1:], norm.weight, norm.bias, norm.eps))
             x = linear(x.view(-1, x.shape[-1]), w2, b2, act=act2)  # [(pixel, a, b), (a', b', 32)]
             # [(pixel, a, b, a', b'), 3]
             torch.mm(x.view(-1, hyper.shape[-1]), hyper[i].T, out=out[i, lo * 16 : hi * 16])
@@ -455,13 +456,6 @@ def _upscale(up, keys, rows, hyper, extent, first=None, kernels=False, chunk=102
     full = keys.new_zeros(b, 3, 4 * side, 4 * side)
     full[:, :, : 4 * th, : 4 * tw].unflatten(3, (tw, 2, 2)).unflatten(2, (th, 2, 2)).copy_(lg)  # no interim copy
     return full
-
-
-def _gelu_(act, x):
-    """``act(x)`` in place for the exact GELU SAM uses (any other activation: ``act(x)``)."""
-    if exact_gelu(act):
-        return torch.ops.aten.gelu_(x)
-    return act(x)
 
 
 def reference_logits(model, features: torch.Tensor, coords: torch.Tensor, batch: int = 64):

@@ -8,8 +8,8 @@ attention's additive mask and ``torch.nn.functional.scaled_dot_product_attention
 does the rest in one fused kernel. The arithmetic is the same up to float rounding
 (``softmax(s q k^T + R) v`` with ``R[q, (kh, kw)] = rel_h[q, kh] + rel_w[q, kw]``);
 ``tests/masks/test_sam_model.py`` checks the embedding against the module's own
-``forward``. The linear layers (qkv, projection, MLP with its GELU fused) go through
-:func:`gaussdet.utils.onednn.linear`, about twice MKL's speed on this project's CPUs;
+``forward``. The linear layers (qkv, projection, MLP with its GELU in place) go through
+:func:`gaussdet.utils.onednn.linear`, about twice MKL's speed on AMD CPUs with AVX-512;
 everything else (patch embedding, windows, norms, neck) is the module's.
 """
 
@@ -91,5 +91,5 @@ def _attention(attn, x: torch.Tensor, buffers: dict) -> torch.Tensor:
 
 
 def _mlp(mlp, x: torch.Tensor) -> torch.Tensor:
-    """segment-anything's ``MLPBlock``: lin2(act(lin1(x))), the exact GELU fused into lin1."""
+    """segment-anything's ``MLPBlock``: lin2(act(lin1(x))), the exact GELU in place on lin1's product."""
     return linear(linear(x, mlp.lin1.weight, mlp.lin1.bias, act=mlp.act), mlp.lin2.weight, mlp.lin2.bias)

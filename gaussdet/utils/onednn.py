@@ -37,7 +37,12 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     # torch's GELU in place rather than oneDNN's fused GELU post-op: the same values, and on
     # an AVX2 EPYC SAM's MLP product [4096, 768] x [768, 3072] took 195 ms with the post-op
     # against 145 without it, plus a few ms for the GELU (hand-timed)
-    return torch.ops.aten.gelu_(y) if exact_gelu(act) else act(y)
+    return activate_(act, y)
+
+
+def activate_(act, x: torch.Tensor) -> torch.Tensor:
+    """``act(x)``, in place for the exact GELU SAM uses (any other activation: ``act(x)``)."""
+    return torch.ops.aten.gelu_(x) if exact_gelu(act) else act(x)
 
 
 def exact_gelu(act) -> bool:
