@@ -11,8 +11,10 @@ the real ones. Each path first segments the image once on a 2x2 grid, so that th
 image is one of a scene's many (the first call of a process also builds oneDNN's kernels
 and faults in its memory). ``kept_masks`` says how many survived, ``decoder_s`` times the
 decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
-segment-anything's own); ``mkl_seconds_per_image`` is the same generator with every float32
-product through ``F.linear`` (MKL) instead of oneDNN (:mod:`gaussdet.utils.onednn`);
+segment-anything's own); ``backend`` names the float32 products' library the generator
+takes on this CPU (:mod:`gaussdet.utils.onednn`: oneDNN with AVX-512, else MKL) and
+``mkl_seconds_per_image`` / ``onednn_seconds_per_image`` is the same generator with every
+product through the other one;
 ``torch_upscale_seconds_per_image`` the same generator with every mask upscaled through
 torch to be scored (``sam.CPU_KERNELS = False``, the path of other devices) instead of
 counted by the compiled kernels of :mod:`gaussdet.masks._upscale_kernels`.
@@ -167,7 +169,7 @@ def products(sam, img: np.ndarray, grid: int) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
 
     def count(fn) -> float:
-        with torch.no_grad(), onednn.disabled(), FlopCounterMode(display=False) as fc:
+        with torch.no_grad(), onednn.use("mkl"), FlopCounterMode(display=False) as fc:
             fn()
         return fc.get_total_flops() / 2e9
 
@@ -183,8 +185,8 @@ def products(sam, img: np.ndarray, grid: int) -> dict:
 
 def product_gflops() -> int:
     """The faster of MKL's (``machine()``'s reading) and oneDNN's 2048^2 float32 product, GFLOPS
-    (on a CPU with AVX-512 oneDNN's is the faster; the generator's products take it)."""
-    return round(max(matmul_gflops(), matmul_gflops(onednn.linear)))
+    (on a CPU with AVX-512 oneDNN's is the faster; the generator's products take it there)."""
+    return round(max(matmul_gflops(), matmul_gflops(lambda a, b: onednn.linear(a, b, onednn=True))))
 
 
 def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
@@ -197,14 +199,16 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     gmac = products(sam, img, grid)
     before = product_gflops()
     out, runs = {}, {}
-    # the same generator with its products through MKL, with torch's per-mask upscaling, or
+    # the same generator with its products through the other library, with torch's per-mask upscaling, or
     # with the decoder's torch path; the generator and its torch-decoder path, the pair the
     # decoder's kernels are judged by, alternate ``repeats`` times (the best of each is
     # reported: this machine's speed changes within minutes), the rest run once
-    paths = {"mkl": onednn.disabled, "torch_upscale": lambda: mock.patch.object(sam_source, "CPU_KERNELS", False),
+    other = "onednn" if onednn.backend() == "mkl" else "mkl"
+    paths = {other: lambda: onednn.use(other),
+             "torch_upscale": lambda: mock.patch.object(sam_source, "CPU_KERNELS", False),
              "torch_decoder": lambda: mock.patch.object(sam_decoder, "CPU_KERNELS", False)}
-    order = [("fast", False), ("torch_decoder", False)] * repeats + [("mkl", False), ("torch_upscale", False),
-                                                                     ("reference", True)]
+    order = [("fast", False), ("torch_decoder", False)] * repeats + [(other, False), ("torch_upscale", False),
+                                                                       ("reference", True)]
     for label, ref in order:
         with paths.get(label, contextlib.nullcontext)():
             grid_segmenter(sam, dict(st, points_per_side=2), LOWERED_UPDATE, reference=ref)(img)  # warm-up
@@ -238,8 +242,9 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     floor = 2 * (gmac["encoder"] + gmac["decoder"]) / gflops
     return {"seconds_per_image": round(out["fast"][0], 1), "reference_seconds_per_image": round(out["reference"][0], 1),
             "speedup": round(out["reference"][0] / out["fast"][0], 2),
-            "mkl_seconds_per_image": round(out["mkl"][0], 1),
-            "mkl_same_masks": same_masks(out["fast"][1], out["mkl"][1])[0],
+            "backend": onednn.backend(),
+            f"{other}_seconds_per_image": round(out[other][0], 1),
+            f"{other}_same_masks": same_masks(out["fast"][1], out[other][1])[0],
             "torch_upscale_seconds_per_image": round(out["torch_upscale"][0], 1),
             "torch_upscale_same_masks": same_masks(out["fast"][1], out["torch_upscale"][1])[0],
             "torch_decoder_seconds_per_image": round(out["torch_decoder"][0], 1),

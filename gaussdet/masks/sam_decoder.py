@@ -21,8 +21,8 @@ arithmetic is done here in another order, exactly (no approximation, the same we
 - the last attention runs for the IoU token and the three multimask tokens alone (the
   other three tokens' outputs are never read);
 - the products that meet the image tokens go through :func:`gaussdet.utils.onednn.linear`
-  (oneDNN's float32 matmul, about twice MKL's on AMD CPUs with AVX-512), the image tokens
-  passed as the weight, so that neither side is copied or transposed;
+  (oneDNN's float32 matmul on CPUs with AVX-512, about twice MKL's on AMD's; MKL on the
+  others), the image tokens passed as the weight, so that neither side is copied or transposed;
 - on a CPU, batches of prompts are decoded side by side, one torch thread each: a single
   batch's many small products and passes over the tokens keep two threads waiting on each
   other. The numbers are those of one stream (tested);

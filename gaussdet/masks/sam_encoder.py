@@ -9,8 +9,8 @@ does the rest in one fused kernel. The arithmetic is the same up to float roundi
 (``softmax(s q k^T + R) v`` with ``R[q, (kh, kw)] = rel_h[q, kh] + rel_w[q, kw]``);
 ``tests/masks/test_sam_model.py`` checks the embedding against the module's own
 ``forward``. The linear layers (qkv, projection, MLP with its GELU in place) go through
-:func:`gaussdet.utils.onednn.linear`, about twice MKL's speed on AMD CPUs with AVX-512;
-everything else (patch embedding, windows, norms, neck) is the module's.
+:func:`gaussdet.utils.onednn.linear` (oneDNN on CPUs with AVX-512, about twice MKL's speed
+on AMD's; MKL on the others); everything else (patch embedding, windows, norms, neck) is the module's.
 """
 
 from __future__ import annotations

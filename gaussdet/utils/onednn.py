@@ -1,11 +1,16 @@
-"""Float32 matrix products through oneDNN on a CPU.
+"""Float32 matrix products on a CPU: through oneDNN where the CPU has AVX-512, else MKL.
 
 For float32 ``torch.matmul`` and ``F.linear`` call MKL's sgemm, which on AMD CPUs takes
 its AVX2 path: about 130 GFLOPS on two EPYC cores with AVX-512, against 220-300 for
-oneDNN's float32 matmul on the same products. On a CPU without AVX-512 both take AVX2
-(``benchmarks/sam.py`` times the SAM stage both ways and names the CPU). Both are IEEE
-float32 products, errors ~1e-7 relative; only the blocking, so the order of the sums,
-differs. Anything else (a GPU, another dtype, autograd) goes through ``F.linear``.
+oneDNN's float32 matmul on the same products. On a CPU without AVX-512 both take AVX2 and
+MKL is the faster: on an AVX2 EPYC (family 25, model 1) SAM's MLP products ran at 150-185
+GFLOPS through MKL against 125-145 through oneDNN, and ViT-H's image encoder took 44.5 s
+against 49.2 (the best of four, alternating; hand-timed). So :func:`linear` takes oneDNN only
+where torch's CPU capability is AVX-512 (:func:`preferred`); ``benchmarks/sam.py`` times the
+SAM stage through both and names the CPU. Both are IEEE float32 products, errors ~1e-7
+relative; only the blocking, so the order of the sums, differs (one machine always takes
+the same path: its outputs repeat). Anything else (a GPU, another dtype, autograd) goes
+through ``F.linear``.
 """
 
 from __future__ import annotations
@@ -16,7 +21,9 @@ import torch
 import torch.nn.functional as F
 
 _OK = None
-_OFF = False
+_WIDE = None
+_FORCED: str | None = None  # "mkl" or "onednn" inside :func:`use`; None: :func:`preferred`
+BACKENDS = ("mkl", "onednn")
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, act=None,
@@ -25,7 +32,8 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     path the exact GELU runs in place on the product.
 
     x: [..., K]; weight: [N, K] (any strides); bias: [N] or None. Returns [..., N].
-    onednn: force the path (None: oneDNN where it applies, see :func:`available`).
+    onednn: force the path (None: oneDNN where it applies and :func:`preferred` or :func:`use`
+    picks it).
     """
     use = _applies(x, weight, bias) if onednn is None else onednn
     if not use:
@@ -58,19 +66,38 @@ def available() -> bool:
     return _OK
 
 
+def preferred() -> bool:
+    """oneDNN is this CPU's faster float32 product: it is in this build and torch's CPU
+    capability is AVX-512 (where MKL takes AVX2 on AMD CPUs)."""
+    global _WIDE
+    if _WIDE is None:
+        _WIDE = available() and torch.backends.cpu.get_cpu_capability() == "AVX512"
+    return _WIDE
+
+
+def backend() -> str:
+    """The backend :func:`linear` takes for a float32 product on the CPU here: "mkl" or "onednn"."""
+    if _FORCED is not None:
+        return _FORCED if available() else "mkl"
+    return "onednn" if preferred() else "mkl"
+
+
 @contextmanager
-def disabled():
-    """Every product through ``F.linear`` (MKL) inside the block: ``benchmarks/sam.py`` times both."""
-    global _OFF
-    before, _OFF = _OFF, True
+def use(name: str):
+    """Every product :func:`linear` makes inside the block through ``name`` ("mkl": ``F.linear``;
+    "onednn", where the build has it): ``benchmarks/sam.py`` times both."""
+    global _FORCED
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, not {name!r}")
+    before, _FORCED = _FORCED, name
     try:
         yield
     finally:
-        _OFF = before
+        _FORCED = before
 
 
 def _applies(x, weight, bias) -> bool:
-    if _OFF or not available() or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32:
+    if backend() != "onednn" or x.device.type != "cpu" or x.dtype != torch.float32 or weight.dtype != torch.float32:
         return False
     grads = (x.requires_grad, weight.requires_grad, bias is not None and bias.requires_grad)
     if torch.is_grad_enabled() and any(grads):

@@ -34,7 +34,22 @@ def test_linear_falls_back_where_onednn_does_not_apply():
     assert not onednn._applies(x.detach().double(), w.double(), None)
     assert not onednn._applies(x.detach().T, w[:, :4], None)  # an input strided along K
     if onednn.available():
-        assert onednn._applies(x.detach(), w, None)
-        with onednn.disabled():
-            assert not onednn._applies(x.detach(), w, None)
+        with onednn.use("onednn"):
+            assert onednn._applies(x.detach(), w, None)
+            with onednn.use("mkl"):
+                assert not onednn._applies(x.detach(), w, None)
+            assert onednn.backend() == "onednn"
     assert torch.allclose(onednn.linear(x.detach().double(), w.double()), F.linear(x.detach().double(), w.double()))
+
+
+def test_backend_follows_the_cpu_unless_forced():
+    wide = torch.backends.cpu.get_cpu_capability() == "AVX512"
+    assert onednn.preferred() == (onednn.available() and wide)
+    assert onednn.backend() == ("onednn" if onednn.preferred() else "mkl")
+    x, w = torch.randn(4, 8), torch.randn(5, 8)
+    assert onednn._applies(x, w, None) == onednn.preferred()
+    with onednn.use("mkl"):
+        assert onednn.backend() == "mkl" and not onednn._applies(x, w, None)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        with onednn.use("blas"):
+            pass
