@@ -14,7 +14,8 @@ decoder alone, ``encoder_s`` the image encoder alone (``reference_encoder_s``:
 segment-anything's own); ``backend`` names the float32 products' library the generator
 takes on this CPU (:mod:`gaussdet.utils.onednn`: oneDNN with AVX-512, else MKL) and
 ``mkl_seconds_per_image`` / ``onednn_seconds_per_image`` is the same generator with every
-product through the other one;
+product through the other one (``mkl_encoder_s`` / ``onednn_encoder_s``: the encoder alone
+through it, alternating with ``encoder_s``);
 ``torch_upscale_seconds_per_image`` the same generator with every mask upscaled through
 torch to be scored (``sam.CPU_KERNELS = False``, the path of other devices) instead of
 counted by the compiled kernels of :mod:`gaussdet.masks._upscale_kernels`.
@@ -221,9 +222,13 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
     SamPredictor(sam).set_image(img)  # segment-anything's image encoder alone
     t_ref_enc = time.perf_counter() - t
     pred = SamPredictor(sam)
-    t_enc, t_dec = [], []
+    t_enc, t_other, t_dec = [], [], []
     pts = build_point_grid(grid) * np.array([img.shape[1], img.shape[0]])
     for _ in range(repeats):
+        with onednn.use(other):  # the encoder through the other library, alternating with its own
+            t = time.perf_counter()
+            set_image(pred, img)
+            t_other.append(time.perf_counter() - t)
         t = time.perf_counter()
         set_image(pred, img)  # the fast path's
         t_enc.append(time.perf_counter() - t)
@@ -251,6 +256,7 @@ def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:
             "torch_decoder_same_masks": same_masks(out["fast"][1], out["torch_decoder"][1])[0],
             "repeats_s": {k: [round(x, 1) for x in v] for k, v in runs.items() if len(v) > 1},
             "encoder_s": round(t_enc, 1),
+            f"{other}_encoder_s": round(min(t_other), 1),
             "reference_encoder_s": round(t_ref_enc, 1),
             "decoder_s": round(t_dec, 1),
             "gmac": gmac, "matmul_gflops": gflops, "matmul_floor_s": round(floor, 1),
