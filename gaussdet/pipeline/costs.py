@@ -39,8 +39,8 @@ class CallCost:
 # benchmarks/results/cost.json, "per_call" (SAM and SAM 2: LangSplat's 32x32 grid, every mask
 # through the predicted-IoU filter; Qwen: ~900 visual tokens, 60 text tokens, 64 new ones, bf16)
 MASK_CALLS: dict[str, CallCost] = {
-    "sam_vit_b": CallCost("SAM ViT-B", 25.1, per_prompt_calls=False),
-    "sam_vit_h": CallCost("SAM ViT-H", 60.4, per_prompt_calls=False),
+    "sam_vit_b": CallCost("SAM ViT-B", 26.7, per_prompt_calls=False),
+    "sam_vit_h": CallCost("SAM ViT-H", 69.1, per_prompt_calls=False),
     "sam2_tiny": CallCost("SAM 2.1 Hiera-tiny", 166.8, per_prompt_calls=False),
     "sam2_small": CallCost("SAM 2.1 Hiera-small", 131.1, per_prompt_calls=False),
     "sam2_base-plus": CallCost("SAM 2.1 Hiera-base-plus", 133.0, per_prompt_calls=False),
