@@ -3,10 +3,11 @@
 For float32 ``torch.matmul`` and ``F.linear`` call MKL's sgemm, which on AMD CPUs takes
 its AVX2 path: about 130 GFLOPS on two EPYC cores with AVX-512, against 220-300 for
 oneDNN's float32 matmul on the same products. On a CPU without AVX-512 both take AVX2 and
-MKL is the faster: on an AVX2 EPYC (family 25, model 1) SAM's MLP products ran at 150-185
-GFLOPS through MKL against 125-145 through oneDNN, and ViT-H's image encoder took 44.5 s
-against 49.2 (the best of four, alternating; hand-timed). So :func:`linear` takes oneDNN only
-where torch's CPU capability is AVX-512 (:func:`preferred`); ``benchmarks/sam.py`` times the
+MKL is the faster on SAM's largest products: on an AVX2 EPYC (family 25, model 1) its MLP
+products ran at 150-185 GFLOPS through MKL against 125-145 through oneDNN (alternating,
+hand-timed), and ViT-H's image encoder took 38.5 s against 43.8 (``benchmarks/results/sam.json``
+at e5728f2; ViT-B's, 10.4 against 9.3, within that run's noise). So :func:`linear` takes oneDNN
+only where torch's CPU capability is AVX-512 (:func:`preferred`); ``benchmarks/sam.py`` times the
 SAM stage through both and names the CPU. Both are IEEE float32 products, errors ~1e-7
 relative; only the blocking, so the order of the sums, differs (one machine always takes
 the same path: its outputs repeat). Anything else (a GPU, another dtype, autograd) goes
