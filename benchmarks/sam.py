@@ -187,7 +187,8 @@ def products(sam, img: np.ndarray, grid: int) -> dict:
 def product_gflops() -> int:
     """The faster of MKL's (``machine()``'s reading) and oneDNN's 2048^2 float32 product, GFLOPS
     (on a CPU with AVX-512 oneDNN's is the faster; the generator's products take it there)."""
-    return round(max(matmul_gflops(), matmul_gflops(lambda a, b: onednn.linear(a, b, onednn=True))))
+    with onednn.use("onednn"):  # MKL's again where the build has no oneDNN linear
+        return round(max(matmul_gflops(), matmul_gflops(onednn.linear)))
 
 
 def time_model(name: str, grid: int, img: np.ndarray, repeats: int = 3) -> dict:

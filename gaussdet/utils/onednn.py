@@ -36,8 +36,8 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     onednn: force the path (None: oneDNN where it applies and :func:`preferred` or :func:`use`
     picks it).
     """
-    use = _applies(x, weight, bias) if onednn is None else onednn
-    if not use:
+    take = _applies(x, weight, bias) if onednn is None else onednn
+    if not take:
         y = F.linear(x, weight, bias)
         return y if act is None else act(y)
     y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
